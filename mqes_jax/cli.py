@@ -1,0 +1,135 @@
+"""``mqes-jax``: command-line entry. Flags are generated from the config dataclasses, so every
+default and help text is defined once, in ``mqes_jax/config.py``."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import typing
+from typing import Any, Sequence
+
+DEFAULT_OUT = "runs/default"
+
+
+def _parse_value(kind, text: str):
+  origin = typing.get_origin(kind)
+  args = typing.get_args(kind)
+  if origin is typing.Union and type(None) in args:  # Optional[T]
+    if text.lower() in ("none", "auto"):
+      return None
+    return _parse_value([a for a in args if a is not type(None)][0], text)
+  if origin is tuple:
+    return tuple(int(x) for x in text.replace("x", ",").split(",") if x)
+  if kind is bool:
+    if text.lower() not in ("true", "false", "1", "0"):
+      raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+    return text.lower() in ("true", "1")
+  return kind(text)
+
+
+def _field_types(cls) -> dict[str, Any]:
+  return typing.get_type_hints(cls)
+
+
+def _add_dataclass_flags(parser, cls, group_name: str | None = None):
+  from mqes_jax.config import field_docs
+
+  docs = field_docs(cls)
+  hints = _field_types(cls)
+  group = parser.add_argument_group(group_name) if group_name else parser
+  for f in dataclasses.fields(cls):
+    if dataclasses.is_dataclass(hints[f.name]):
+      continue
+    kind = hints[f.name]
+    default = f.default if f.default is not dataclasses.MISSING else None
+    group.add_argument(
+        f"--{f.name.replace('_', '-')}", dest=f.name, default=argparse.SUPPRESS, metavar=f.name.upper(),
+        type=lambda text, kind=kind: _parse_value(kind, text),
+        help=f"{docs.get(f.name, '')} (default: {default})")
+
+
+def _config_from_args(ns: argparse.Namespace, base=None):
+  from mqes_jax.config import LearningHyperparams, TrainConfig
+  from mqes_jax.exploration import ExplorationSettings
+
+  given = vars(ns)
+  base = base or TrainConfig()
+
+  def pick(cls, obj):
+    names = {f.name for f in dataclasses.fields(cls)}
+    return {k: v for k, v in given.items() if k in names and not dataclasses.is_dataclass(getattr(obj, k))}
+
+  learning = base.learning.replace(**pick(LearningHyperparams, base.learning))
+  exploration = base.exploration.replace(**pick(ExplorationSettings, base.exploration))
+  return dataclasses.replace(base, **pick(TrainConfig, base), learning=learning, exploration=exploration)
+
+
+def build_parser() -> argparse.ArgumentParser:
+  from mqes_jax.config import LearningHyperparams, TrainConfig
+  from mqes_jax.exploration import ExplorationSettings
+
+  parser = argparse.ArgumentParser(prog="mqes-jax", description="MQES and its baselines on Brax MJX tasks.")
+  sub = parser.add_subparsers(dest="command")
+
+  train = sub.add_parser("train", help="train one configuration over one or more seeds",
+                         description="Train; with no arguments runs the default job (a few minutes on a CPU).")
+  _add_dataclass_flags(train, TrainConfig)
+  _add_dataclass_flags(train, LearningHyperparams, "learning hyperparameters (traced)")
+  _add_dataclass_flags(train, ExplorationSettings, "exploration step (oac, doac, mqes_g, mqes_q)")
+  train.add_argument("--out", default=None, help=f"output directory (default: {DEFAULT_OUT}/TASK-ALGO)")
+  train.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+  sub.add_parser("tasks", help="list the tasks")
+  sub.add_parser("algos", help="list the algorithms")
+  return parser
+
+
+def cmd_train(ns) -> int:
+  from mqes_jax.runner import train_run
+
+  config = _config_from_args(ns)
+  try:
+    config.validate()
+  except ValueError as e:
+    print(f"mqes-jax train: error: {e}", file=sys.stderr)
+    return 2
+  out = ns.out or os.path.join(DEFAULT_OUT, f"{config.task}-{config.algo}")
+  print(f"training {config.algo} on {config.task}: {config.seeds} seed(s) x {config.steps:,} steps -> {out}",
+        file=sys.stderr)
+  result = train_run(config, out, progress=not ns.no_progress, log=lambda m: print(m, file=sys.stderr))
+  summary = result["summary"]
+  print(f"results: {out}/metrics.csv (per-epoch metrics), {out}/config.json, {out}/summary.json",
+        file=sys.stderr)
+  print(json.dumps(summary))
+  return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+  parser = build_parser()
+  argv = list(sys.argv[1:] if argv is None else argv)
+  if not argv:
+    argv = ["train"]
+  ns = parser.parse_args(argv)
+  if ns.command == "train":
+    return cmd_train(ns)
+  if ns.command == "tasks":
+    from mqes_jax.envs import task_descriptions
+
+    for name, desc in task_descriptions().items():
+      print(f"{name:28s} {desc}")
+    return 0
+  if ns.command == "algos":
+    from mqes_jax.algorithms import ALGORITHMS
+
+    for a in ALGORITHMS.values():
+      print(f"{a.name:8s} {a.description}")
+    return 0
+  parser.print_help()
+  return 2
+
+
+if __name__ == "__main__":
+  sys.exit(main())

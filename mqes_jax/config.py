@@ -1,0 +1,158 @@
+"""Run configuration: one frozen dataclass, the only place defaults live.
+
+``TrainConfig`` holds static choices (sizes, task, algorithm: a change means a new compile).
+``LearningHyperparams`` and ``ExplorationSettings``' float fields are traced: they travel inside
+the training state as arrays, so one compiled program serves a vmapped grid of them.
+Each field's docstring is its documentation and its ``--help`` text (see ``field_docs``).
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import functools
+import inspect
+import textwrap
+from typing import Any, Optional
+
+from flax import struct
+
+from mqes_jax.exploration import ExplorationSettings
+
+
+@struct.dataclass
+class LearningHyperparams:
+  """Traced learning hyperparameters (paper Table 1)."""
+
+  gamma: float = 0.99
+  """Discount factor."""
+  tau: float = 5e-3
+  """Target-critic Polyak smoothing, applied after every gradient step."""
+  learning_rate: float = 3e-4
+  """Adam learning rate for actor, critics and temperature."""
+  huber_kappa: float = 1.0
+  """Quantile Huber threshold kappa (DSAC's quantile regression loss)."""
+  initial_alpha: float = 1.0
+  """Initial entropy temperature; tuned automatically towards the target entropy -|A|."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+  """One training run (all its seeds)."""
+
+  task: str = "inverted_pendulum"
+  """Task name (`mqes-jax tasks` lists them)."""
+  algo: str = "dsac"
+  """Algorithm: sac, dsac, oac, doac, mqes_g, mqes_q."""
+  steps: int = 20_000
+  """Environment steps per seed (a multiple of steps_per_epoch)."""
+  seeds: int = 1
+  """Number of seeds, run as one vmapped program."""
+  seed: int = 0
+  """First seed id; seed ids are seed, seed+1, ..., each with its own key jax.random.key(id)."""
+  episode_length: int = 100
+  """Time limit of an episode (paper: 100). Truncation is bootstrapped through, not terminal."""
+  steps_per_epoch: int = 100
+  """Environment steps (= gradient steps) between evaluations (paper: 100)."""
+  warmup_steps: Optional[int] = None
+  """Steps collected with the untrained, unshifted policy before updates start (rounded up to whole epochs). None: min(10000, steps // 10)."""
+  batch_size: int = 256
+  """Minibatch size of each gradient step."""
+  hidden_sizes: tuple[int, ...] = (256, 256)
+  """Hidden layer sizes of actor and critics."""
+  num_quantiles: int = 20
+  """Quantiles N of the distributional critics (dsac, doac, mqes_*)."""
+  buffer_capacity: Optional[int] = None
+  """Replay capacity per seed. None: min(1e6, steps)."""
+  eval_episodes: int = 10
+  """Deterministic evaluation episodes per evaluation."""
+  eval_every: int = 1
+  """Evaluate every this many epochs."""
+  epochs_per_chunk: int = 10
+  """Epochs per compiled host call (metrics are written after each); rounded down to a divisor of the epoch count."""
+  learning: LearningHyperparams = LearningHyperparams()
+  """Traced learning hyperparameters."""
+  exploration: ExplorationSettings = ExplorationSettings()
+  """Exploration-step settings (used by oac, doac, mqes_g, mqes_q)."""
+
+  # -- derived sizes -----------------------------------------------------------------------------
+  @property
+  def num_epochs(self) -> int:
+    return self.steps // self.steps_per_epoch
+
+  @property
+  def warmup_epochs(self) -> int:
+    warmup = min(10_000, self.steps // 10) if self.warmup_steps is None else self.warmup_steps
+    return -(-warmup // self.steps_per_epoch)
+
+  @property
+  def capacity(self) -> int:
+    return int(min(1_000_000, self.steps) if self.buffer_capacity is None else self.buffer_capacity)
+
+  @property
+  def chunk_epochs(self) -> int:
+    """Largest divisor of num_epochs not above epochs_per_chunk: one program serves every chunk."""
+    n = max(1, min(self.epochs_per_chunk, self.num_epochs))
+    while self.num_epochs % n:
+      n -= 1
+    return n
+
+  def validate(self) -> "TrainConfig":
+    """Checks every field; raises ValueError naming the bad value and the valid ones. No compiling."""
+    from mqes_jax.algorithms import check_algo_name
+    from mqes_jax.envs import check_task_name
+
+    check_task_name(self.task)
+    check_algo_name(self.algo)
+
+    def positive(name):
+      value = getattr(self, name)
+      if not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+
+    for name in ("steps", "seeds", "episode_length", "steps_per_epoch", "batch_size",
+                 "num_quantiles", "eval_episodes", "eval_every", "epochs_per_chunk"):
+      positive(name)
+    if self.steps % self.steps_per_epoch:
+      raise ValueError(
+          f"steps must be a multiple of steps_per_epoch ({self.steps_per_epoch}), got {self.steps}; "
+          f"e.g. {max(1, round(self.steps / self.steps_per_epoch)) * self.steps_per_epoch}")
+    if self.warmup_steps is not None and not 0 <= self.warmup_steps <= self.steps:
+      raise ValueError(f"warmup_steps must be in [0, steps={self.steps}], got {self.warmup_steps}")
+    if self.buffer_capacity is not None and self.buffer_capacity < 1:
+      raise ValueError(f"buffer_capacity must be >= 1, got {self.buffer_capacity}")
+    if not self.hidden_sizes or any(h < 1 for h in self.hidden_sizes):
+      raise ValueError(f"hidden_sizes must be positive integers, got {self.hidden_sizes}")
+    if self.seed < 0:
+      raise ValueError(f"seed must be >= 0, got {self.seed}")
+    self.exploration.validate()
+    return self
+
+  def to_dict(self) -> dict[str, Any]:
+    return dataclasses.asdict(self) | {
+        "learning": dataclasses.asdict(self.learning),
+        "exploration": dataclasses.asdict(self.exploration),
+    }
+
+  @classmethod
+  def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+    d = dict(d)
+    d["learning"] = LearningHyperparams(**d.get("learning", {}))
+    d["exploration"] = ExplorationSettings(**d.get("exploration", {}))
+    if "hidden_sizes" in d:
+      d["hidden_sizes"] = tuple(d["hidden_sizes"])
+    return cls(**d)
+
+
+@functools.cache
+def field_docs(cls) -> dict[str, str]:
+  """Attribute docstrings (the string literal under each field) of a dataclass, by field name."""
+  tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+  body = tree.body[0].body
+  docs = {}
+  for node, nxt in zip(body, body[1:]):
+    if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
+        and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
+        and isinstance(nxt.value.value, str)):
+      docs[node.target.id] = " ".join(nxt.value.value.split())
+  return docs

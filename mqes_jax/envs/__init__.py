@@ -1,0 +1,26 @@
+"""Environments: Brax MJX tasks with time limits, auto-reset and the task variants."""
+
+from mqes_jax.envs.tasks import (
+    DEFAULT_EPISODE_LENGTH,
+    Task,
+    check_task_name,
+    make_task,
+    register_task,
+    task_descriptions,
+    task_names,
+)
+from mqes_jax.envs.time_limit import EpisodeState, StepInfo, Transition, make_episode_fns
+
+__all__ = [
+    "DEFAULT_EPISODE_LENGTH",
+    "EpisodeState",
+    "StepInfo",
+    "Task",
+    "Transition",
+    "check_task_name",
+    "make_episode_fns",
+    "make_task",
+    "register_task",
+    "task_descriptions",
+    "task_names",
+]

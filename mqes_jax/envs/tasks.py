@@ -1,0 +1,113 @@
+"""Task registry: Brax environments on the MJX backend, by name, with the paper's time limit.
+
+A task is built by a function returning a Brax ``Env``; variants (sparse rewards, observation
+noise) are Brax wrappers registered here under their own names, so every name works wherever a
+task is accepted (train, sweeps, calibration).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from typing import Callable, NamedTuple
+
+import jax
+
+from mqes_jax.envs.time_limit import make_episode_fns
+
+DEFAULT_EPISODE_LENGTH = 100  # the paper's maximum episode length (Table 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSpec:
+  name: str
+  build: Callable[[], object]
+  """Returns the Brax environment (already wrapped for variants)."""
+  description: str
+
+
+_TASKS: dict[str, TaskSpec] = {}
+
+
+def register_task(name: str, build: Callable[[], object], description: str) -> None:
+  _TASKS[name] = TaskSpec(name=name, build=build, description=description)
+
+
+def task_names() -> list[str]:
+  return sorted(_TASKS)
+
+
+def task_descriptions() -> dict[str, str]:
+  return {n: _TASKS[n].description for n in task_names()}
+
+
+def check_task_name(name: str) -> None:
+  """Raises a ValueError naming the valid tasks; cheap, called before anything compiles."""
+  if name not in _TASKS:
+    raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(task_names())}")
+
+
+def brax_env(brax_name: str, **kwargs):
+  # Imported lazily: brax's import is slow and prints warnings that are not ours.
+  with warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    from brax import envs as brax_envs
+
+    return brax_envs.get_environment(brax_name, backend="mjx", **kwargs)
+
+
+class Task(NamedTuple):
+  name: str
+  env: object
+  obs_size: int
+  action_size: int
+  episode_length: int
+  reset: Callable
+  """``reset(key) -> EpisodeState``"""
+  step: Callable
+  """``step(state, action, key) -> (EpisodeState, Transition, StepInfo)``"""
+
+
+def make_task(name: str, episode_length: int = DEFAULT_EPISODE_LENGTH) -> Task:
+  check_task_name(name)
+  env = _TASKS[name].build()
+  reset, step = make_episode_fns(env, episode_length)
+  # Shapes by abstract evaluation: Brax's eager ``env.observation_size`` runs a real reset
+  # (tens of seconds on CPU for MJX); ``eval_shape`` traces without compiling.
+  obs_shape = jax.eval_shape(reset, jax.random.key(0)).obs.shape
+  if len(obs_shape) != 1:
+    raise ValueError(f"task {name!r} has observation shape {obs_shape}; only flat vectors are supported")
+  return Task(
+      name=name,
+      env=env,
+      obs_size=int(obs_shape[0]),
+      action_size=int(env.action_size),
+      episode_length=episode_length,
+      reset=reset,
+      step=step,
+  )
+
+
+_STANDARD = {
+    "ant": "Ant (MJX): 8-dim action, quadruped locomotion.",
+    "halfcheetah": "HalfCheetah (MJX): 6-dim action, planar running.",
+    "hopper": "Hopper (MJX): 3-dim action, planar hopping; terminates when unhealthy.",
+    "walker2d": "Walker2d (MJX): 6-dim action, planar walking; terminates when unhealthy.",
+    "humanoid": "Humanoid (MJX): 17-dim action; terminates when the torso falls.",
+    "humanoidstandup": "HumanoidStandup (MJX): 17-dim action, rewarded for raising the torso.",
+    "pusher": "Pusher (MJX): 7-dim arm pushing an object to a goal.",
+    "inverted_pendulum": "InvertedPendulum (MJX): 1-dim action; small task for tests and the default job.",
+    "inverted_double_pendulum": "InvertedDoublePendulum (MJX): 1-dim action; small task.",
+    "reacher": "Reacher (MJX): 2-dim arm reaching a target; small task.",
+}
+for _name, _desc in _STANDARD.items():
+  register_task(_name, lambda _n=_name: brax_env(_n), _desc)
+
+
+def _point_mass():
+  from mqes_jax.envs.point_mass import PointMass
+
+  return PointMass()
+
+
+register_task("point_mass", _point_mass, "Pure-JAX 2-D reaching (no physics engine); compiles in seconds, for tests.")

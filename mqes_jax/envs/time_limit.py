@@ -1,0 +1,107 @@
+"""Episodes on top of a Brax environment: time limit, auto-reset, and the transition to store.
+
+Brax's own ``EpisodeWrapper`` folds truncation into ``done`` and its ``AutoResetWrapper`` replaces
+the observation with the reset one (and always resets to the same initial state). For off-policy
+learning we need the opposite: the stored ``next_obs`` is the true observation reached by the
+action (from before the reset), ``terminated`` is the environment's own terminal flag only, and a
+time-limit truncation ends the episode without being a terminal state (the critic bootstraps
+through it). Each reset draws a fresh initial state from a key supplied by the caller.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+class Transition(NamedTuple):
+  """One stored step. ``terminated`` is 1.0 only for true terminal states, never for time limits."""
+
+  obs: jax.Array
+  action: jax.Array
+  reward: jax.Array
+  next_obs: jax.Array
+  terminated: jax.Array
+
+
+@struct.dataclass
+class EpisodeState:
+  """The environment's state plus what the time limit and the episode bookkeeping need."""
+
+  env_state: Any
+  """Brax ``State`` of the underlying environment."""
+  steps: jax.Array
+  """Steps taken in the current episode (int32)."""
+  episode_return: jax.Array
+  """Undiscounted return accumulated so far in the current episode (float32)."""
+
+  @property
+  def obs(self) -> jax.Array:
+    return self.env_state.obs
+
+
+class StepInfo(NamedTuple):
+  """What the loop logs about a step, beside the stored transition."""
+
+  done: jax.Array
+  """1.0 when the episode ended at this step (terminated or truncated)."""
+  truncated: jax.Array
+  """1.0 when the episode ended by the time limit alone."""
+  episode_return: jax.Array
+  """Return of the episode that ended at this step (meaningful only where done)."""
+
+
+def _canonical(tree):
+  # Fixed dtypes and no weak types: reset and step outputs must have identical avals, otherwise
+  # ``jnp.where`` below or a ``lax.scan`` carry would promote or retrace.
+  return jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.result_type(x)), tree)
+
+
+def make_episode_fns(env, episode_length: int):
+  """Returns pure ``reset(key) -> EpisodeState`` and ``step(state, action, key)``.
+
+  ``step`` returns ``(next_state, transition, info)``; ``next_state`` has already been reset where
+  the episode ended, with a fresh initial state drawn from ``key``.
+  """
+  if episode_length < 1:
+    raise ValueError(f"episode_length must be >= 1, got {episode_length}")
+
+  def reset(key: jax.Array) -> EpisodeState:
+    env_state = _canonical(env.reset(key))
+    return EpisodeState(
+        env_state=env_state,
+        steps=jnp.zeros((), jnp.int32),
+        episode_return=jnp.zeros((), jnp.float32),
+    )
+
+  def step(state: EpisodeState, action: jax.Array, key: jax.Array):
+    next_env_state = _canonical(env.step(state.env_state, action))
+    steps = state.steps + 1
+    reward = next_env_state.reward.astype(jnp.float32)
+    terminated = next_env_state.done.astype(jnp.float32)
+    truncated = jnp.where(
+        (steps >= episode_length) & (terminated == 0), 1.0, 0.0
+    ).astype(jnp.float32)
+    done = jnp.maximum(terminated, truncated)
+    episode_return = state.episode_return + reward
+
+    transition = Transition(
+        obs=state.obs,
+        action=action,
+        reward=reward,
+        next_obs=next_env_state.obs,  # the true next observation, before any reset
+        terminated=terminated,
+    )
+    info = StepInfo(done=done, truncated=truncated, episode_return=episode_return)
+
+    fresh = reset(key)
+    continued = EpisodeState(env_state=next_env_state, steps=steps, episode_return=episode_return)
+    # Brax states carry per-step bookkeeping (done, reward, metrics) that differ from reset's only
+    # in value, so a leafwise select keeps the pytree and avals fixed.
+    next_state = jax.tree.map(lambda a, b: jnp.where(done > 0, a, b), fresh, continued)
+    return next_state, transition, info
+
+  return reset, step

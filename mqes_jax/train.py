@@ -1,0 +1,253 @@
+"""The one training loop: ``make_train(config) -> train(key)``, pure and compiled whole.
+
+An epoch is ``steps_per_epoch`` environment steps, each followed by one gradient step (none during
+warm-up), then a deterministic evaluation. Everything, environment included, is inside one
+program; seeds are a ``jax.vmap`` over keys. Algorithms plug in two things: the critic's loss
+(scalar or quantile) and the behaviour policy.
+
+Warm-up and evaluation are switched with ``lax.cond`` on the epoch index, which is shared by all
+seeds (unbatched under ``vmap``), so the branch not taken costs nothing.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from mqes_jax import losses, replay_buffer
+from mqes_jax.algorithms import get_algorithm
+from mqes_jax.behaviour import make_behaviour_policy
+from mqes_jax.config import TrainConfig
+from mqes_jax.envs import EpisodeState, Task, Transition, make_task
+from mqes_jax.networks import Networks, make_networks, sample_tanh_gaussian
+
+
+@struct.dataclass
+class SeedState:
+  """Everything one seed's run carries from step to step (checkpointed whole)."""
+
+  actor_params: Any
+  critic_params: Any
+  target_critic_params: Any
+  log_alpha: jax.Array
+  actor_opt_state: Any
+  critic_opt_state: Any
+  alpha_opt_state: Any
+  buffer: replay_buffer.BufferState
+  env: EpisodeState
+  key: jax.Array
+  learning: Any
+  """LearningHyperparams with array leaves (traced)."""
+  exploration: Any
+  """ExplorationSettings with array leaves (traced)."""
+  env_steps: jax.Array
+  grad_steps: jax.Array
+
+
+class Trainer(NamedTuple):
+  config: TrainConfig
+  task: Task
+  networks: Networks
+  init: Callable
+  """``init(key, learning=None, exploration=None) -> SeedState``"""
+  run_epoch: Callable
+  """``run_epoch(state, epoch_index) -> (state, metrics)``; epoch_index is a shared int32."""
+  train: Callable
+  """``train(key) -> (state, metrics stacked over epochs)``"""
+  evaluate: Callable
+  """``evaluate(actor_params, key) -> mean deterministic return``"""
+  transition_spec: Transition
+
+
+UPDATE_METRICS = ("critic_loss", "actor_loss", "alpha", "entropy", "q_mean")
+
+
+def _adam():
+  # The learning rate lives in the optimiser state, so it is traced (vmappable across a grid).
+  return optax.inject_hyperparams(optax.adam)(learning_rate=3e-4)
+
+
+def _adam_init(params, learning_rate):
+  state = _adam().init(params)
+  return state._replace(hyperparams={**state.hyperparams, "learning_rate": jnp.asarray(learning_rate, jnp.float32)})
+
+
+def _nan_like(tree):
+  return jax.tree.map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype), tree)
+
+
+def _as_arrays(tree):
+  return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), tree)
+
+
+def make_trainer(config: TrainConfig, task: Task | None = None) -> Trainer:
+  config.validate()
+  algo = get_algorithm(config.algo)
+  task = task or make_task(config.task, config.episode_length)
+  num_outputs = config.num_quantiles if algo.critic == "quantile" else 1
+  nets = make_networks(task.obs_size, task.action_size, config.hidden_sizes, num_outputs)
+  critic_loss_fn = losses.quantile_critic_loss if algo.critic == "quantile" else losses.scalar_critic_loss
+  behaviour = make_behaviour_policy(algo, nets, config.exploration)
+  target_entropy = -float(task.action_size)
+  optimiser = _adam()
+
+  transition_spec = Transition(
+      obs=jax.ShapeDtypeStruct((task.obs_size,), jnp.float32),
+      action=jax.ShapeDtypeStruct((task.action_size,), jnp.float32),
+      reward=jax.ShapeDtypeStruct((), jnp.float32),
+      next_obs=jax.ShapeDtypeStruct((task.obs_size,), jnp.float32),
+      terminated=jax.ShapeDtypeStruct((), jnp.float32),
+  )
+
+  def init(key, learning=None, exploration=None) -> SeedState:
+    learning = _as_arrays(config.learning if learning is None else learning)
+    exploration = config.exploration if exploration is None else exploration
+    exploration = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), exploration)
+    k_actor, k_critic, k_env, k_loop = jax.random.split(key, 4)
+    actor_params = nets.actor_init(k_actor)
+    critic_params = nets.critic_init(k_critic)
+    log_alpha = jnp.log(learning.initial_alpha)
+    return SeedState(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_critic_params=critic_params,
+        log_alpha=log_alpha,
+        actor_opt_state=_adam_init(actor_params, learning.learning_rate),
+        critic_opt_state=_adam_init(critic_params, learning.learning_rate),
+        alpha_opt_state=_adam_init(log_alpha, learning.learning_rate),
+        buffer=replay_buffer.init(transition_spec, config.capacity),
+        env=task.reset(k_env),
+        key=k_loop,
+        learning=learning,
+        exploration=exploration,
+        env_steps=jnp.zeros((), jnp.int32),
+        grad_steps=jnp.zeros((), jnp.int32),
+    )
+
+  # -- gradient step -------------------------------------------------------------------------------
+  def update(state: SeedState, batch: Transition, key):
+    hp = state.learning
+    k_next, k_actor = jax.random.split(key)
+    alpha = jnp.exp(state.log_alpha)
+
+    def critic_objective(critic_params):
+      mu, sigma = nets.actor_apply(state.actor_params, batch.next_obs)
+      next_action, next_log_prob = sample_tanh_gaussian(k_next, mu, sigma)
+      next_values = nets.critic_apply(state.target_critic_params, batch.next_obs, next_action)
+      target = jax.vmap(losses.soft_target, in_axes=(0, 0, 0, 0, None, None))(
+          next_values, next_log_prob, batch.reward, batch.terminated, hp.gamma, alpha)
+      values = nets.critic_apply(critic_params, batch.obs, batch.action)
+      loss = jax.vmap(critic_loss_fn, in_axes=(0, 0, None))(values, target, hp.huber_kappa)
+      return jnp.mean(loss), jnp.mean(values)
+
+    (critic_loss, q_mean), grads = jax.value_and_grad(critic_objective, has_aux=True)(state.critic_params)
+    updates, critic_opt_state = optimiser.update(grads, state.critic_opt_state, state.critic_params)
+    critic_params = optax.apply_updates(state.critic_params, updates)
+
+    def actor_objective(actor_params):
+      mu, sigma = nets.actor_apply(actor_params, batch.obs)
+      action, log_prob = sample_tanh_gaussian(k_actor, mu, sigma)
+      values = nets.critic_apply(critic_params, batch.obs, action)
+      return jnp.mean(jax.vmap(losses.actor_loss, in_axes=(0, 0, None))(values, log_prob, alpha)), log_prob
+
+    (actor_loss, log_prob), grads = jax.value_and_grad(actor_objective, has_aux=True)(state.actor_params)
+    updates, actor_opt_state = optimiser.update(grads, state.actor_opt_state, state.actor_params)
+    actor_params = optax.apply_updates(state.actor_params, updates)
+
+    alpha_grad = jax.grad(lambda la: jnp.mean(losses.temperature_loss(la, log_prob, target_entropy)))(state.log_alpha)
+    updates, alpha_opt_state = optimiser.update(alpha_grad, state.alpha_opt_state, state.log_alpha)
+    log_alpha = optax.apply_updates(state.log_alpha, updates)
+
+    target_critic_params = optax.incremental_update(critic_params, state.target_critic_params, hp.tau)
+    metrics = dict(critic_loss=critic_loss, actor_loss=actor_loss, alpha=alpha,
+                   entropy=-jnp.mean(log_prob), q_mean=q_mean)
+    state = state.replace(
+        actor_params=actor_params, critic_params=critic_params, target_critic_params=target_critic_params,
+        log_alpha=log_alpha, actor_opt_state=actor_opt_state, critic_opt_state=critic_opt_state,
+        alpha_opt_state=alpha_opt_state, grad_steps=state.grad_steps + 1)
+    return state, metrics
+
+  # -- one environment step (+ one gradient step when learning) -------------------------------------
+  def plain_policy(state, obs, key):
+    mu, sigma = nets.actor_apply(state.actor_params, obs)
+    return jnp.tanh(mu + sigma * jax.random.normal(key, mu.shape))
+
+  def env_step(state: SeedState, learn):
+    """One environment step, then one gradient step if ``learn`` (an unbatched bool: a real branch)."""
+    key, k_act, k_env, k_update = jax.random.split(state.key, 4)
+    obs = state.env.obs
+
+    def explore(_):
+      return behaviour(state.actor_params, state.critic_params, obs, k_act, state.exploration)
+
+    def warm_up(_):  # the untrained policy, unshifted; diagnostics are NaN
+      diagnostics = jax.eval_shape(explore, None)[1]
+      return plain_policy(state, obs, k_act), _nan_like(diagnostics)
+
+    action, diagnostics = jax.lax.cond(learn, explore, warm_up, None)
+    env, transition, info = task.step(state.env, action, k_env)
+    state = state.replace(env=env, key=key, env_steps=state.env_steps + 1,
+                          buffer=replay_buffer.add(state.buffer, transition))
+
+    def learn_step(state):
+      k_sample, k = jax.random.split(k_update)
+      return update(state, replay_buffer.sample(state.buffer, k_sample, config.batch_size), k)
+
+    def skip_step(state):
+      return state, {k: jnp.full((), jnp.nan) for k in UPDATE_METRICS}
+
+    state, update_metrics = jax.lax.cond(learn, learn_step, skip_step, state)
+    step_metrics = dict(done=info.done, episode_return=info.episode_return, **update_metrics, **diagnostics)
+    return state, step_metrics
+
+  def run_epoch(state: SeedState, epoch_index):
+    learn = epoch_index >= config.warmup_epochs
+    state, m = jax.lax.scan(lambda s, _: env_step(s, learn), state, None, config.steps_per_epoch)
+    done = m.pop("done")
+    returns = m.pop("episode_return")
+    episodes = jnp.sum(done)
+    metrics = {k: jnp.mean(v) for k, v in m.items()}
+    # Mean return of the training episodes that ended in this epoch (NaN if none did).
+    metrics["train_return"] = jnp.where(episodes > 0, jnp.sum(done * returns) / jnp.maximum(episodes, 1), jnp.nan)
+    metrics["train_episodes"] = episodes
+    key, k_eval = jax.random.split(state.key)
+    state = state.replace(key=key)
+    do_eval = (epoch_index + 1) % config.eval_every == 0
+    metrics["eval_return"] = jax.lax.cond(
+        do_eval, lambda: evaluate(state.actor_params, k_eval), lambda: jnp.full((), jnp.nan))
+    metrics["env_steps"] = state.env_steps
+    return state, metrics
+
+  def evaluate(actor_params, key):
+    """Mean undiscounted return of eval_episodes deterministic episodes (tanh of the mean action)."""
+    env = task.env
+    states = jax.vmap(env.reset)(jax.random.split(key, config.eval_episodes))
+
+    def step(carry, _):
+      env_state, alive, total = carry
+      mu, _ = nets.actor_apply(actor_params, env_state.obs)
+      env_state = jax.vmap(env.step)(env_state, jnp.tanh(mu))
+      total = total + alive * env_state.reward
+      alive = alive * (1.0 - env_state.done)
+      return (env_state, alive, total), None
+
+    carry = (states, jnp.ones(config.eval_episodes), jnp.zeros(config.eval_episodes))
+    (_, _, total), _ = jax.lax.scan(step, carry, None, config.episode_length)
+    return jnp.mean(total)
+
+  def train(key):
+    state = init(key)
+    return jax.lax.scan(run_epoch, state, jnp.arange(config.num_epochs, dtype=jnp.int32))
+
+  return Trainer(config=config, task=task, networks=nets, init=init, run_epoch=run_epoch, train=train,
+                 evaluate=evaluate, transition_spec=transition_spec)
+
+
+def make_train(config: TrainConfig) -> Callable:
+  """PureJaxRL-style entry: ``jax.jit(jax.vmap(make_train(cfg)))(keys)`` trains many seeds at once."""
+  return make_trainer(config).train

@@ -1,0 +1,104 @@
+"""The training loop: learning thresholds, seed handling, warm-up and compile-once."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mqes_jax import cli
+from mqes_jax.config import TrainConfig
+from mqes_jax.runner import make_chunk_fn, seed_keys, train_run
+from mqes_jax.train import make_trainer
+
+# point_mass: untrained policies score about -100 over an episode, a good one about -10.
+LEARN = dict(task="point_mass", steps=5000, warmup_steps=500, hidden_sizes=(32, 32), batch_size=128,
+             epochs_per_chunk=25)
+LEARNING_THRESHOLD = -40.0
+
+
+def _final_eval(rows, last=5):
+  ev = [r["eval_return"] for r in rows if r["eval_return"] == r["eval_return"]]
+  return float(np.mean(ev[-last:])), float(np.mean(ev[:5]))
+
+
+@pytest.mark.parametrize("algo", ["sac", "dsac"])
+def test_learns_point_mass_past_threshold(algo, tmp_path):
+  result = train_run(TrainConfig(algo=algo, seeds=1, **LEARN), tmp_path, progress=False)
+  final, first = _final_eval(result["rows"])
+  assert first < -70.0, first  # the untrained policy really is bad
+  assert final > LEARNING_THRESHOLD, (algo, final)
+  losses = [r["critic_loss"] for r in result["rows"] if r["critic_loss"] == r["critic_loss"]]
+  assert np.all(np.isfinite(losses)) and len(losses) > 0
+
+
+SMALL = TrainConfig(task="point_mass", algo="sac", steps=600, warmup_steps=200, hidden_sizes=(16, 16),
+                    batch_size=32, epochs_per_chunk=3, seeds=3, seed=4)
+
+
+@pytest.fixture(scope="module")
+def vmapped_run(tmp_path_factory):
+  return train_run(SMALL, tmp_path_factory.mktemp("vmapped"), progress=False)
+
+
+def test_seed_of_vmapped_run_equals_single_run(vmapped_run, tmp_path):
+  single = train_run(dataclasses.replace(SMALL, seeds=1, seed=5), tmp_path, progress=False)
+  vm = [r for r in vmapped_run["rows"] if r["seed"] == 5]
+  assert len(vm) == len(single["rows"]) == SMALL.num_epochs
+  for a, b in zip(vm, single["rows"]):
+    for k in ("eval_return", "critic_loss", "train_return"):
+      np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-5, err_msg=k)
+
+
+def test_different_seeds_give_different_runs(vmapped_run):
+  rows = vmapped_run["rows"]
+  by_seed = {s: [r["eval_return"] for r in rows if r["seed"] == s] for s in (4, 5, 6)}
+  assert by_seed[4] != by_seed[5] and by_seed[5] != by_seed[6]
+
+
+def test_warmup_then_one_update_per_step(vmapped_run):
+  states = vmapped_run["states"]
+  np.testing.assert_array_equal(states.env_steps, SMALL.steps)
+  np.testing.assert_array_equal(states.grad_steps, SMALL.steps - SMALL.warmup_epochs * SMALL.steps_per_epoch)
+  rows = [r for r in vmapped_run["rows"] if r["seed"] == 4]
+  warm = SMALL.warmup_epochs
+  assert all(r["critic_loss"] != r["critic_loss"] for r in rows[:warm])  # NaN: no updates
+  assert all(np.isfinite(r["critic_loss"]) for r in rows[warm:])
+
+
+def test_chunk_is_traced_once():
+  cfg = dataclasses.replace(SMALL, seeds=2)
+  trainer = make_trainer(cfg)
+  traces = []
+  counted = trainer._replace(run_epoch=lambda s, e: (traces.append(1), trainer.run_epoch(s, e))[1])
+  chunk = make_chunk_fn(counted, cfg.chunk_epochs)
+  states = jax.jit(jax.vmap(trainer.init))(seed_keys(cfg))
+  for first in range(0, cfg.num_epochs, cfg.chunk_epochs):
+    states, _ = chunk(states, jnp.int32(first))
+  assert len(traces) == 1 and chunk._cache_size() == 1
+
+
+def test_pure_train_function_vmaps_over_keys():
+  cfg = dataclasses.replace(SMALL, steps=300, warmup_steps=100, seeds=2)
+  from mqes_jax.train import make_train
+
+  states, metrics = jax.jit(jax.vmap(make_train(cfg)))(jax.random.split(jax.random.key(0), 2))
+  assert metrics["eval_return"].shape == (2, cfg.num_epochs)
+  np.testing.assert_array_equal(states.env_steps, [300, 300])
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--task", "antt"], "valid tasks"),
+    (["--algo", "ppo"], "valid algorithms: sac, dsac"),
+    (["--steps", "0"], "steps must be"),
+    (["--seeds", "0"], "seeds must be"),
+    (["--steps", "150"], "multiple of steps_per_epoch"),
+    (["--variant", "cauchy"], "gaussian"),
+])
+def test_bad_arguments_are_refused_before_compiling(argv, message, capsys, monkeypatch):
+  import mqes_jax.runner as runner
+
+  monkeypatch.setattr(runner, "train_run", lambda *a, **k: pytest.fail("compiled despite bad arguments"))
+  assert cli.main(["train", *argv, "--out", "/nonexistent"]) == 2
+  assert message in capsys.readouterr().err
