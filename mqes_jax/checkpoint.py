@@ -72,7 +72,7 @@ def restore_states(run_dir, like_states, epochs_done: int | None = None):
     step = manager.latest_step() if epochs_done is None else epochs_done
     if step is None:
       raise FileNotFoundError(f"no checkpoint under {run_dir}/checkpoints")
-    abstract = _abstract(keys_to_data(like_states))
+    abstract = jax.eval_shape(keys_to_data, like_states)
     restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
   return data_to_keys(restored["state"], like_states), step
 

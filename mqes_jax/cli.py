@@ -13,6 +13,15 @@ from typing import Any, Sequence
 
 DEFAULT_OUT = "runs/default"
 
+# Subcommands that live in their own modules: each module defines
+# ``add_arguments(parser)`` and ``run(namespace) -> exit code``, and ``HELP`` (one line).
+PLUGIN_COMMANDS = {
+    "calibrate-sparse": "mqes_jax.envs.calibration",
+    "sweep": "mqes_jax.sweep",
+    "report": "mqes_jax.report",
+    "bench": "benchmarks.bench",
+}
+
 
 def _parse_value(kind, text: str):
   origin = typing.get_origin(kind)
@@ -82,6 +91,19 @@ def build_parser() -> argparse.ArgumentParser:
   train.add_argument("--out", default=None, help=f"output directory (default: {DEFAULT_OUT}/TASK-ALGO)")
   train.add_argument("--no-progress", action="store_true", help="no progress bar")
 
+  import importlib
+
+  for name, module_name in PLUGIN_COMMANDS.items():
+    try:
+      module = importlib.import_module(module_name)
+    except ModuleNotFoundError as e:
+      if e.name not in (module_name, module_name.rsplit(".", 1)[0]):
+        raise
+      continue  # e.g. benchmarks/ is not installed with the package
+    p = sub.add_parser(name, help=module.HELP, description=module.HELP)
+    module.add_arguments(p)
+    p.set_defaults(plugin=module)
+
   sub.add_parser("tasks", help="list the tasks")
   sub.add_parser("algos", help="list the algorithms")
   return parser
@@ -127,6 +149,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     for a in ALGORITHMS.values():
       print(f"{a.name:8s} {a.description}")
     return 0
+  if getattr(ns, "plugin", None) is not None:
+    return int(ns.plugin.run(ns) or 0)
   parser.print_help()
   return 2
 

@@ -136,7 +136,7 @@ class TrainConfig:
 
   @classmethod
   def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
-    d = dict(d)
+    d = {k: v for k, v in d.items() if k != "grid"}  # a run record may carry its grid beside the config
     d["learning"] = LearningHyperparams(**d.get("learning", {}))
     d["exploration"] = ExplorationSettings(**d.get("exploration", {}))
     if "hidden_sizes" in d:

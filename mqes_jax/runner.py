@@ -7,6 +7,7 @@ per-epoch metrics come to the host. Files are written atomically (write, then re
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import os
@@ -41,6 +42,41 @@ def seed_keys(config: TrainConfig) -> jax.Array:
   return jnp.stack([jax.random.key(config.seed + i) for i in range(config.seeds)])
 
 
+def traced_field_names() -> dict[str, str]:
+  """Names a grid may vary (traced, so a grid shares one program), and where each lives."""
+  from mqes_jax.config import LearningHyperparams
+  from mqes_jax.exploration import ExplorationSettings
+
+  names = {f.name: "learning" for f in dataclasses.fields(LearningHyperparams)}
+  names |= {f.name: "exploration" for f in dataclasses.fields(ExplorationSettings)
+            if f.metadata.get("pytree_node", True)}
+  return names
+
+
+def grid_members(config: TrainConfig, grid: Sequence[dict] | None = None) -> list[dict]:
+  """The vmapped members of a run: every grid point x every seed, as labels {"seed": id, **point}."""
+  valid = traced_field_names()
+  for point in grid or []:
+    for name in point:
+      if name not in valid:
+        raise ValueError(f"grid field {name!r} is not a traced hyperparameter; valid: {', '.join(valid)}")
+  return [{"seed": config.seed + i, **point} for point in (grid or [{}]) for i in range(config.seeds)]
+
+
+def member_inputs(config: TrainConfig, members: Sequence[dict]):
+  """Keys and per-member traced settings, stacked along the member axis."""
+  where = traced_field_names()
+
+  def settings(m, group, base):
+    return base.replace(**{k: v for k, v in m.items() if where.get(k) == group})
+
+  stack = lambda trees: jax.tree.map(lambda *x: jnp.stack([jnp.asarray(v, jnp.float32) for v in x]), *trees)
+  keys = jnp.stack([jax.random.key(m["seed"]) for m in members])
+  learning = stack([settings(m, "learning", config.learning) for m in members])
+  exploration = stack([settings(m, "exploration", config.exploration) for m in members])
+  return keys, learning, exploration
+
+
 def make_chunk_fn(trainer: Trainer, chunk_epochs: int):
   """``chunk(states, first_epoch) -> (states, metrics[chunk_epochs, seeds])``, jitted, states donated."""
 
@@ -53,13 +89,13 @@ def make_chunk_fn(trainer: Trainer, chunk_epochs: int):
   return jax.jit(chunk, donate_argnums=0)
 
 
-def metrics_rows(metrics: dict[str, np.ndarray], seed_ids: Sequence[int], first_epoch: int) -> list[dict]:
+def metrics_rows(metrics: dict[str, np.ndarray], members: Sequence[dict], first_epoch: int) -> list[dict]:
   """One row per seed per epoch; epochs without an evaluation are kept (eval_return empty)."""
   num_epochs, num_seeds = np.asarray(metrics["env_steps"]).shape
   rows = []
   for e in range(num_epochs):
     for s in range(num_seeds):
-      row = {"seed": seed_ids[s], "epoch": first_epoch + e + 1}
+      row = {**members[s], "epoch": first_epoch + e + 1}
       for k, v in metrics.items():
         x = np.asarray(v)[e, s]
         row[k] = int(x) if np.issubdtype(x.dtype, np.integer) else float(x)
@@ -108,59 +144,155 @@ class Progress:
       sys.stderr.write("\n")
 
 
-def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = True,
-              log=print) -> dict[str, Any]:
-  """Trains ``config.seeds`` seeds of one configuration; writes config.json, metrics.csv, summary."""
+def seed_mesh(num_seeds: int, devices=None, log=print):
+  """A 1-D ``Mesh`` over the seed axis, on as many devices as divide the number of seeds."""
+  devices = list(jax.devices() if devices is None else devices)
+  n = len(devices)
+  while num_seeds % n:
+    n -= 1
+  if n < len(devices):
+    log(f"note: {num_seeds} seeds do not divide over {len(devices)} devices; using {n} of them "
+        f"(choose a seed count divisible by {len(devices)} to use all)")
+  return jax.sharding.Mesh(np.array(devices[:n]), ("seeds",))
+
+
+def shard_seeds(states, mesh):
+  """Places every leaf's leading (seed) axis across the mesh; nothing else is split."""
+  spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seeds"))
+  return jax.device_put(states, spec)
+
+
+def _run_record(config: TrainConfig, grid) -> dict:
+  return json.loads(json.dumps(config.to_dict() | ({"grid": list(grid)} if grid else {})))
+
+
+def _config_matches(out: Path, record: dict) -> bool:
+  try:
+    return json.loads((out / "config.json").read_text()) == record
+  except FileNotFoundError:
+    return False
+
+
+def _parse_cell(text: str):
+  if text == "":
+    return float("nan")
+  try:
+    return int(text)
+  except ValueError:
+    return float(text)
+
+
+def _read_rows(path: Path, last_epoch: int) -> list[dict]:
+  if not path.exists():
+    return []
+  rows = []
+  with open(path) as f:
+    for r in csv.DictReader(f):
+      if int(r["epoch"]) > last_epoch:
+        continue
+      rows.append({k: _parse_cell(v) for k, v in r.items()})
+  return rows
+
+
+def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = True, log=print,
+              resume: bool = True, checkpoint_every_s: float | None = 300.0, devices=None,
+              max_chunks: int | None = None, grid: Sequence[dict] | None = None) -> dict[str, Any]:
+  """Trains ``config.seeds`` seeds of one configuration as one program; writes to ``out_dir``:
+  config.json, metrics.csv (rewritten atomically after each chunk), orbax checkpoints, summary.json.
+
+  resume: continue from the newest checkpoint in ``out_dir`` if its config.json equals ``config``
+  (bit-identical to an uninterrupted run on the same device); a finished run is not recomputed.
+  checkpoint_every_s: seconds between checkpoints (None: only at the end; 0: after every chunk).
+  devices: the seed axis is sharded over these (default: all visible devices).
+  max_chunks: stop after this many chunks (for tests of interruption).
+  grid: points of traced hyperparameters (e.g. [{"exploration_ratio": 0.4}, ...]); every point
+    x every seed is one member of the same vmapped program.
+  """
+  from mqes_jax import checkpoint
+
   config.validate()
+  members = grid_members(config, grid)
+  record = _run_record(config, grid)
   out = Path(out_dir)
   out.mkdir(parents=True, exist_ok=True)
-  atomic_write_text(out / "config.json", json.dumps(config.to_dict(), indent=2) + "\n")
+  if resume and (out / "summary.json").exists() and _config_matches(out, record):
+    log(f"{out}: already finished; skipping")
+    return {"summary": json.loads((out / "summary.json").read_text()), "states": None,
+            "rows": _read_rows(out / "metrics.csv", config.num_epochs), "trainer": None, "skipped": True}
 
   trainer = make_trainer(config)
-  seed_ids = [config.seed + i for i in range(config.seeds)]
+  n = len(members)
   item_bytes = replay_buffer.bytes_per_item(trainer.transition_spec)
-  log(f"replay buffer: {config.seeds} seeds x {config.capacity:,} transitions x {item_bytes} B = "
-      f"{config.seeds * config.capacity * item_bytes / 2**20:,.1f} MiB")
+  log(f"replay buffer: {n} members (seeds x grid) x {config.capacity:,} transitions x {item_bytes} B = "
+      f"{n * config.capacity * item_bytes / 2**20:,.1f} MiB")
 
   t_start = time.perf_counter()
-  states = jax.jit(jax.vmap(trainer.init))(seed_keys(config))
+  mesh = seed_mesh(n, devices, log)
+  init = jax.jit(jax.vmap(trainer.init))
+  inputs = member_inputs(config, members)
+  first_epoch, rows = 0, []
+  done_epochs = checkpoint.latest_epoch(out) if resume and _config_matches(out, record) else None
+  if done_epochs:
+    like = jax.eval_shape(init, *inputs)
+    states, first_epoch = checkpoint.restore_states(out, like, done_epochs)
+    rows = _read_rows(out / "metrics.csv", first_epoch)
+    log(f"resuming {out} from epoch {first_epoch}")
+  else:
+    states = init(*inputs)
+    atomic_write_text(out / "config.json", json.dumps(record, indent=2) + "\n")
+  states = shard_seeds(states, mesh)
+
   chunk_epochs = config.chunk_epochs
   chunk = make_chunk_fn(trainer, chunk_epochs)
   compiled = chunk.lower(states, jnp.int32(0)).compile()
   compile_s = time.perf_counter() - t_start
-  log(f"compiled in {compile_s:.1f}s; {config.num_epochs} epochs in chunks of {chunk_epochs}")
+  log(f"compiled in {compile_s:.1f}s; {config.num_epochs} epochs in chunks of {chunk_epochs} "
+      f"on {mesh.devices.size} device(s)")
 
-  rows: list[dict] = []
-  bar = Progress(config.steps, config.seeds, enabled=progress)
+  bar = Progress(config.steps, n, enabled=progress)
   bar.start()
-  t_run = time.perf_counter()
-  for first_epoch in range(0, config.num_epochs, chunk_epochs):
-    states, metrics = compiled(states, jnp.int32(first_epoch))
+  t_run, last_save = time.perf_counter(), time.perf_counter()
+  steps_run, chunks_run, epoch = 0, 0, first_epoch
+  while epoch < config.num_epochs and (max_chunks is None or chunks_run < max_chunks):
+    states, metrics = compiled(states, jnp.int32(epoch))
     metrics = jax.device_get(metrics)
-    new_rows = metrics_rows(metrics, seed_ids, first_epoch)
-    rows.extend(new_rows)
+    rows.extend(metrics_rows(metrics, members, epoch))
     atomic_write_text(out / "metrics.csv", rows_to_csv(rows))
-    bar.update((first_epoch + chunk_epochs) * config.steps_per_epoch,
-               float(np.nanmean(metrics["eval_return"][-1])) if np.isfinite(metrics["eval_return"][-1]).any() else None)
+    chunks_run += 1
+    steps_run += chunk_epochs * config.steps_per_epoch
+    epoch += chunk_epochs
+    last_eval = metrics["eval_return"][-1]
+    bar.update(epoch * config.steps_per_epoch, float(np.nanmean(last_eval)) if np.isfinite(last_eval).any() else None)
+    due = checkpoint_every_s is not None and time.perf_counter() - last_save >= checkpoint_every_s
+    if epoch >= config.num_epochs or due:
+      checkpoint.save(out, epoch, states)
+      last_save = time.perf_counter()
   jax.block_until_ready(states)
   run_s = time.perf_counter() - t_run
   bar.close()
+  if epoch < config.num_epochs:  # stopped on purpose (max_chunks): keep the newest state
+    if checkpoint.latest_epoch(out) != epoch:
+      checkpoint.save(out, epoch, states)
+    return {"summary": None, "states": states, "rows": rows, "trainer": trainer, "skipped": False}
 
   final = {}
   for r in rows:
     if r["eval_return"] == r["eval_return"]:  # not NaN
-      final[r["seed"]] = r["eval_return"]
+      final[json.dumps({k: r[k] for k in members[0]})] = r["eval_return"]
   summary = {
       "task": config.task,
       "algo": config.algo,
-      "seeds": seed_ids,
-      "final_eval_return": [final.get(s) for s in seed_ids],
+      "seeds": [m["seed"] for m in members],
+      **({"grid": [{k: v for k, v in m.items() if k != "seed"} for m in members]} if grid else {}),
+      "final_eval_return": [final.get(json.dumps(m)) for m in members],
       "env_steps_per_seed": config.steps,
       "compile_s": round(compile_s, 2),
       "run_s": round(run_s, 2),
       "wall_s": round(time.perf_counter() - t_start, 2),
-      "env_steps_per_s": round(config.steps * config.seeds / run_s, 1),
+      "env_steps_per_s": round(steps_run * n / max(run_s, 1e-9), 1),
+      "devices": int(mesh.devices.size),
+      "device_kind": jax.devices()[0].device_kind,
       "out": str(out),
   }
   atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
-  return {"summary": summary, "states": states, "rows": rows, "trainer": trainer}
+  return {"summary": summary, "states": states, "rows": rows, "trainer": trainer, "skipped": False}

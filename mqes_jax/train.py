@@ -214,7 +214,7 @@ def make_trainer(config: TrainConfig, task: Task | None = None) -> Trainer:
     metrics = {k: jnp.mean(v) for k, v in m.items()}
     # Mean return of the training episodes that ended in this epoch (NaN if none did).
     metrics["train_return"] = jnp.where(episodes > 0, jnp.sum(done * returns) / jnp.maximum(episodes, 1), jnp.nan)
-    metrics["train_episodes"] = episodes
+    metrics["train_episodes"] = episodes.astype(jnp.int32)
     key, k_eval = jax.random.split(state.key)
     state = state.replace(key=key)
     do_eval = (epoch_index + 1) % config.eval_every == 0

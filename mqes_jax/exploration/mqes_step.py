@@ -60,7 +60,7 @@ What the formulas imply (tests/test_mqes_step.py asserts each)
   flips the shift. mu_E is unchanged by adding a constant to all quantiles, by scaling all
   quantiles by c > 0 and by swapping the two critics. mean_i zE_i = mu_Z - sigma_epi.
 - Gaussian variant: Phi in [0.5, 1) and G in [1, 2] for C = 0.5. Quantile variant: z* >= Q_UB >=
-  mean_i zE_i, so Phi >= 1/N (hard) or > 1/(2N) (smooth); Phi < 0.5 is possible.
+  mean_i zE_i >= min_i zE_i, so Phi >= 1/N (hard) or >= 1/(2N) (smooth); Phi < 0.5 is possible.
 - m_i > 0 iff sigma_T,i < G e / sqrt(2 pi). With sigma_T near 1 and G near 1 (MQES_Q early in
   training) m can be negative, and the shift then points downhill on Q_UB in those dimensions;
   ``frac_negative_m`` counts it.

@@ -24,7 +24,6 @@ from __future__ import annotations
 from typing import Callable
 
 import chex
-import jax
 import jax.numpy as jnp
 
 from mqes_jax.exploration.mqes_step import (

@@ -1,0 +1,180 @@
+"""``mqes-jax calibrate-sparse``: a sparse task's threshold by the paper's rule (Sec. 5.3, App. E).
+
+The threshold is the 99.9% quantile of the task's per-step quantity (see ``mqes_jax.envs.sparse``)
+under untrained behaviour. Untrained behaviour here is exactly the training loop's warm-up: a
+freshly initialised actor of the package (``make_networks(obs, act, (256, 256), 1)``) acting with
+``tanh(mu + sigma * xi)``, on the base (dense) task with the same time limit and auto-reset as
+training (an episode that terminates early is followed by a fresh one within its 100-step slot).
+
+Sampling: ``policies`` independent fresh initialisations (so the quantile is over untrained
+behaviour in general, not one particular initialisation), each running ``episodes / policies``
+parallel 100-step episode slots; ``num_samples = episodes * 100`` per-step quantities. Everything,
+the quantile included, is one jitted, vmapped program, a pure function of the seed's key.
+"""
+
+from __future__ import annotations
+
+import datetime
+import functools
+import json
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mqes_jax.envs import sparse
+
+HELP = "calibrate a sparse task's threshold: the 99.9% quantile of its per-step quantity under the untrained policy"
+
+QUANTILE = 0.999
+HIDDEN_SIZES = (256, 256)  # the package's default actor (TrainConfig.hidden_sizes)
+DEFAULT_EPISODES = 1000
+DEFAULT_POLICIES = 10
+# Humanoid's MJX step is several times slower on a CPU; its default sample is smaller.
+TASK_DEFAULT_EPISODES = {"humanoid": 200, "humanoidstandup": 200}
+
+
+def _progress_as_reward(env, base: str):
+  """The base env, unchanged except that its reward is the sparse task's per-step quantity."""
+  from brax.envs.base import Wrapper
+
+  class ProgressAsReward(Wrapper):
+    def reset(self, rng):
+      state = self.env.reset(rng)
+      return state.replace(reward=jnp.zeros((), jnp.float32))
+
+    def step(self, state, action):
+      next_state = self.env.step(state.replace(metrics=dict(state.metrics)), action)
+      return next_state.replace(reward=sparse.progress(base, self.env, state, next_state))
+
+  return ProgressAsReward(env)
+
+
+@functools.lru_cache(maxsize=None)
+def make_sampler(task: str, episodes: int, policies: int = DEFAULT_POLICIES, episode_length: int = 100,
+                 quantile: float = QUANTILE):
+  """Returns jitted ``sample(key) -> (samples[episodes * episode_length], quantile_value)``."""
+  from mqes_jax.envs.tasks import make_task
+  from mqes_jax.envs.time_limit import make_episode_fns
+  from mqes_jax.networks import make_networks
+
+  base = sparse.base_name(task)
+  if episodes < 1 or policies < 1 or episodes % policies:
+    raise ValueError(f"episodes ({episodes}) must be a positive multiple of policies ({policies})")
+  per_policy = episodes // policies
+  dense = make_task(base, episode_length)
+  env = _progress_as_reward(dense.env, base)
+  reset, step = make_episode_fns(env, episode_length)
+  nets = make_networks(dense.obs_size, dense.action_size, HIDDEN_SIZES, 1)
+
+  def one_policy(key):
+    k_init, k_reset, k_roll = jax.random.split(key, 3)
+    params = nets.actor_init(k_init)
+    states = jax.vmap(reset)(jax.random.split(k_reset, per_policy))
+
+    def body(states, k):
+      k_act, k_env = jax.random.split(k)
+      mu, sigma = nets.actor_apply(params, states.obs)
+      action = jnp.tanh(mu + sigma * jax.random.normal(k_act, mu.shape))  # as the warm-up does
+      states, transition, _ = jax.vmap(step)(states, action, jax.random.split(k_env, per_policy))
+      return states, transition.reward
+
+    _, q = jax.lax.scan(body, states, jax.random.split(k_roll, episode_length))
+    return q  # [episode_length, per_policy]
+
+  @jax.jit
+  def sample(key):
+    samples = jax.vmap(one_policy)(jax.random.split(key, policies)).reshape(-1)
+    return samples, jnp.quantile(samples, quantile)
+
+  return sample
+
+
+def default_episodes(task: str) -> int:
+  return TASK_DEFAULT_EPISODES.get(sparse.base_name(task), DEFAULT_EPISODES)
+
+
+def calibrate(task: str, episodes: int | None = None, seed: int = 0, policies: int = DEFAULT_POLICIES,
+              episode_length: int = 100, return_samples: bool = False) -> dict:
+  """Runs the calibration; returns its record (and the samples under ``"samples"`` if asked)."""
+  base = sparse.base_name(task)
+  episodes = default_episodes(base) if episodes is None else episodes
+  t0 = time.perf_counter()
+  sample = make_sampler(base, episodes, policies, episode_length)
+  samples, value = jax.device_get(sample(jax.random.key(seed)))
+  seconds = time.perf_counter() - t0
+  samples = np.asarray(samples)
+  record = {
+      "task": f"sparse_{base}",
+      "quantity": sparse.QUANTITIES[base][1],
+      "threshold": round(float(value), 6),
+      "quantile": QUANTILE,
+      "num_samples": int(samples.size),
+      "episodes": episodes,
+      "episode_length": episode_length,
+      "policies": policies,
+      "seed": seed,
+      "paper_threshold": sparse.PAPER_THRESHOLDS[base],
+      "fraction_at_or_above": float(np.mean(samples >= value)),
+      "sample_mean": float(samples.mean()),
+      "sample_max": float(samples.max()),
+      "command": (f"mqes-jax calibrate-sparse --task {base} --episodes {episodes} --policies {policies} "
+                  f"--seed {seed}"),
+      "date": datetime.date.today().isoformat(),
+      "backend": jax.default_backend(),
+      "jax": jax.__version__,
+      "seconds": round(seconds, 1),
+  }
+  if return_samples:
+    record["samples"] = samples
+  return record
+
+
+def write_record(record: dict, path: str = sparse.THRESHOLDS_FILE) -> None:
+  data = {}
+  if os.path.exists(path):
+    with open(path) as f:
+      data = json.load(f)
+  data.setdefault("description", (
+      "Sparse-task thresholds: the 99.9% quantile of each task's per-step quantity under the untrained "
+      "policy (the paper's rule, Sec. 5.3 / App. E), made by the command recorded with each; "
+      "paper_threshold is the paper's Table 2 value for the gym v2 task."))
+  tasks = data.setdefault("tasks", {})
+  base = sparse.base_name(record["task"])
+  tasks[base] = {k: v for k, v in record.items() if k != "samples"}
+  data["tasks"] = {k: tasks[k] for k in sorted(tasks)}
+  tmp = path + ".tmp"
+  with open(tmp, "w") as f:
+    json.dump(data, f, indent=2)
+    f.write("\n")
+  os.replace(tmp, path)
+
+
+def add_arguments(parser) -> None:
+  parser.add_argument("--task", required=True,
+                      help=f"task: one of {', '.join(sparse.SPARSE_BASES)}, with or without the sparse_ prefix")
+  parser.add_argument("--episodes", type=int, default=None,
+                      help=f"100-step episode slots sampled (default {DEFAULT_EPISODES}; "
+                           + ", ".join(f"{k} {v}" for k, v in TASK_DEFAULT_EPISODES.items()) + ")")
+  parser.add_argument("--policies", type=int, default=DEFAULT_POLICIES,
+                      help=f"fresh policy initialisations the episodes are split over (default {DEFAULT_POLICIES})")
+  parser.add_argument("--seed", type=int, default=0, help="seed of the sampling key (default 0)")
+  parser.add_argument("--write", action="store_true",
+                      help=f"record the result in {os.path.relpath(sparse.THRESHOLDS_FILE)}")
+
+
+def run(ns) -> int:
+  try:
+    base = sparse.base_name(ns.task)
+    record = calibrate(base, ns.episodes, ns.seed, ns.policies)
+  except ValueError as e:
+    print(f"mqes-jax calibrate-sparse: error: {e}", file=sys.stderr)
+    return 2
+  print(json.dumps(record))
+  if ns.write:
+    write_record(record)
+    print(f"recorded in {sparse.THRESHOLDS_FILE}", file=sys.stderr)
+  return 0

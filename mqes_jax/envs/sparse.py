@@ -1,0 +1,182 @@
+"""Sparse-reward MuJoCo tasks (paper Sec. 5.3, Appendix E).
+
+The reward is 1.0 on a step whose per-step progress quantity reaches the task's threshold
+(``quantity >= threshold``), else 0.0, so a 100-step episode returns at most 100. The dense
+reward and all its components (healthy bonus, control and contact costs) are left out of it
+entirely: the sparse reward is the indicator alone. The base environment's dynamics, observation
+and termination are kept unchanged (Hopper, Walker2d, Ant and Humanoid still end when unhealthy).
+
+Per-step quantity, per task (the paper does not say which; these are the readings of
+``docs/protocol.md``, each taken from the state rather than recomputed from the physics):
+
+=================  ==========================================================================
+sparse_ant          forward (x) velocity of the torso, ``metrics['x_velocity']`` of Brax's Ant:
+                    (torso x after - torso x before) / dt. The quantity Ant's dense forward
+                    reward is built from.
+sparse_hopper       forward (x) velocity of the torso, ``metrics['x_velocity']`` (same formula).
+sparse_halfcheetah  forward (x) velocity of the torso, ``metrics['x_velocity']`` (same formula).
+sparse_walker2d     forward (x) velocity of the torso, ``metrics['x_velocity']`` (same formula).
+sparse_humanoid     forward (x) velocity of the centre of mass, ``metrics['x_velocity']``: Brax's
+                    Humanoid (like gym's) measures progress by its centre of mass, not the torso.
+                    The raw velocity, without the dense reward's 1.25 weight.
+sparse_humanoid-    upward progress of the torso, (torso z after - torso z before) / dt, read
+standup             from the pipeline states before and after the step. Brax's own
+                    ``metrics['reward_linup']`` is z_after / dt (the height, not progress), so a
+                    threshold on it would reward lying at a given height rather than rising.
+=================  ==========================================================================
+
+Forward velocity is the "move distance per step" divided by dt, the quantity the walkers' dense
+rewards are built from; for HumanoidStandup, whose dense reward is about height, it is the rise
+per step divided by dt.
+
+Thresholds are the paper's rule (99.9% quantile of the per-step quantity under untrained
+behaviour) re-run on these Brax MJX tasks by ``mqes-jax calibrate-sparse`` and recorded, with the
+command that made them, in ``sparse_thresholds.json`` beside the paper's values (Brax's MJX
+models differ from gym's v2 ones, so the paper's numbers are not reused).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+THRESHOLDS_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "sparse_thresholds.json")
+
+PAPER_THRESHOLDS = {  # the paper's Table 2 (gym v2 tasks)
+    "ant": 0.13,
+    "hopper": 0.605,
+    "halfcheetah": 3.5,
+    "walker2d": 0.525,
+    "humanoid": 0.17,
+    "humanoidstandup": 0.18,
+}
+
+SPARSE_BASES = tuple(PAPER_THRESHOLDS)
+
+
+def _metric(name: str) -> Callable:
+  def quantity(env, prev_state, next_state):
+    del env, prev_state
+    return next_state.metrics[name]
+
+  return quantity
+
+
+def _torso_rise(env, prev_state, next_state):
+  z0 = prev_state.pipeline_state.x.pos[0, 2]
+  z1 = next_state.pipeline_state.x.pos[0, 2]
+  return (z1 - z0) / env.dt
+
+
+QUANTITIES: dict[str, tuple[Callable, str]] = {
+    "ant": (_metric("x_velocity"), "torso forward (x) velocity, metrics['x_velocity']"),
+    "hopper": (_metric("x_velocity"), "torso forward (x) velocity, metrics['x_velocity']"),
+    "halfcheetah": (_metric("x_velocity"), "torso forward (x) velocity, metrics['x_velocity']"),
+    "walker2d": (_metric("x_velocity"), "torso forward (x) velocity, metrics['x_velocity']"),
+    "humanoid": (_metric("x_velocity"), "centre-of-mass forward (x) velocity, metrics['x_velocity']"),
+    "humanoidstandup": (_torso_rise, "torso upward velocity, (z_after - z_before) / dt"),
+}
+
+
+def base_name(task: str) -> str:
+  """``sparse_ant`` or ``ant`` -> ``ant``; raises a ValueError for tasks without a sparse version."""
+  name = task[len("sparse_"):] if task.startswith("sparse_") else task
+  if name not in QUANTITIES:
+    raise ValueError(f"no sparse version of {task!r}; choose from: "
+                     + ", ".join(sorted(SPARSE_BASES) + [f"sparse_{b}" for b in sorted(SPARSE_BASES)]))
+  return name
+
+
+def progress(base: str, env, prev_state, next_state) -> jax.Array:
+  """The per-step quantity of ``base`` for the Brax step ``prev_state -> next_state`` (float32)."""
+  fn, _ = QUANTITIES[base]
+  return jnp.asarray(fn(env, prev_state, next_state), jnp.float32)
+
+
+def load_thresholds(path: str = THRESHOLDS_FILE) -> dict:
+  """The recorded calibrations: ``{base: {threshold, quantile, num_samples, seed, command, ...}}``."""
+  if not os.path.exists(path):
+    return {}
+  with open(path) as f:
+    return json.load(f).get("tasks", {})
+
+
+def threshold(base: str) -> float:
+  entry = load_thresholds().get(base)
+  if entry is None:
+    raise ValueError(f"no calibrated threshold for sparse_{base} in {THRESHOLDS_FILE}; "
+                     f"run: mqes-jax calibrate-sparse --task {base} --write")
+  return float(entry["threshold"])
+
+
+def SparseReward(env, base: str, threshold_value):  # noqa: N802 (a class, built lazily)
+  """Returns the Brax wrapper of ``env`` whose reward is ``1[progress >= threshold_value]``.
+
+  ``threshold_value`` may be a Python float or a traced scalar. ``state.metrics`` gains
+  ``sparse_progress`` (the quantity) and ``dense_reward`` (the base env's reward, for diagnostics
+  only; it never enters the sparse reward). The class is created on first use so that importing
+  this module (done by the task registry) does not import Brax.
+  """
+  return _sparse_class()(env, base, threshold_value)
+
+
+_CLASS = None
+
+
+def _sparse_class():
+  global _CLASS
+  if _CLASS is not None:
+    return _CLASS
+  from brax.envs.base import Wrapper
+
+  class SparseRewardWrapper(Wrapper):
+    def __init__(self, env, base, threshold_value):
+      super().__init__(env)
+      if base not in QUANTITIES:
+        raise ValueError(f"no sparse quantity for {base!r}")
+      self.base = base
+      self.threshold = threshold_value
+
+    def reset(self, rng):
+      state = self.env.reset(rng)
+      zero = jnp.zeros((), jnp.float32)
+      metrics = {**state.metrics, "sparse_progress": zero, "dense_reward": jnp.asarray(state.reward, jnp.float32)}
+      return state.replace(reward=zero, metrics=metrics)
+
+    def step(self, state, action):
+      # A copy of the metrics: Brax's step updates the dict it is given in place.
+      next_state = self.env.step(state.replace(metrics=dict(state.metrics)), action)
+      quantity = progress(self.base, self.env, state, next_state)
+      reward = (quantity >= self.threshold).astype(jnp.float32)
+      metrics = {**next_state.metrics, "sparse_progress": quantity,
+                 "dense_reward": jnp.asarray(next_state.reward, jnp.float32)}
+      return next_state.replace(reward=reward, metrics=metrics)
+
+  _CLASS = SparseRewardWrapper
+  return _CLASS
+
+
+def make_sparse(base: str, threshold_value: float | None = None):
+  """The sparse version of the Brax task ``base`` with the shipped threshold (or the one given)."""
+  from mqes_jax.envs.tasks import brax_env
+
+  thr = threshold(base) if threshold_value is None else threshold_value
+  return SparseReward(brax_env(base), base, thr)
+
+
+def register_all(register_task) -> None:
+  entries = load_thresholds()
+  for base in SPARSE_BASES:
+    _, what = QUANTITIES[base]
+    thr = entries.get(base, {}).get("threshold")
+    shown = f"{thr:.4g}" if thr is not None else "(not calibrated)"
+    register_task(
+        f"sparse_{base}",
+        lambda b=base: make_sparse(b),
+        f"Sparse {base}: reward 1 on a step where the {what} >= {shown} "
+        f"(our 99.9% quantile under untrained behaviour; paper {PAPER_THRESHOLDS[base]}), else 0.",
+    )

@@ -1,0 +1,782 @@
+"""``mqes-jax report RUN_DIR``: learning curves and results tables of one run or a whole sweep.
+
+Finds every run directory under RUN_DIR (a ``config.json`` with task and algo, normally beside a
+``metrics.csv``, at any depth), groups runs into cells by (task, algorithm, and whatever else
+differs between their configs), and writes, into ``RUN_DIR/report`` by default:
+
+* ``<task>.png``: eval return against env steps, one line per cell (mean over seeds, +-1 std band);
+* ``results.md`` / ``results.csv``: one row per task, one column group per cell: mean +- std over
+  seeds of each seed's score at the budget (as the paper's Table 3), the interquartile mean with
+  a stratified-bootstrap 95% interval (Agarwal et al. 2021), seeds and steps reached, and, for the
+  paper's tasks and algorithms, the paper's Table 3 value beside ours, labelled "paper (gym v2)";
+* ``cells.csv`` (one row per task x cell) and ``scores.csv`` (one row per seed): the same numbers
+  in long form.
+
+A seed's score is the mean eval_return over its last K evaluations (``--last-epochs``). A cell
+whose seeds have not all reached the configured budget, or that has fewer seeds than configured,
+is marked incomplete everywhere it appears.
+
+Pure NumPy + matplotlib (Agg); importing this module imports neither JAX nor matplotlib.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import math
+import os
+import sys
+import zlib
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+
+from mqes_jax import paper_results
+
+HELP = "learning curves (PNG) and results tables (mean +- std, IQM with bootstrap CI, paper's Table 3) of a run or sweep"
+
+DEFAULT_LAST_EPOCHS = 10
+DEFAULT_BOOTSTRAP = 2000
+DEFAULT_SEED = 0
+IQM_METHODS = ("trim", "fractional")
+
+IGNORED_CONFIG_FIELDS = frozenset({"seed", "seeds", "epochs_per_chunk", "out", "out_dir"})
+"""Config fields that never distinguish cells: runs differing only in these are merged (seeds pooled)."""
+
+ALGO_ORDER = ("sac", "dsac", "oac", "doac", "mqes_g", "mqes_q")
+
+
+# ------------------------------------------------------------------------------------------------
+# Statistics
+# ------------------------------------------------------------------------------------------------
+
+
+def iqm(x, axis: int = -1, method: str = "trim") -> np.ndarray:
+  """Interquartile mean along ``axis``.
+
+  ``method="trim"``: drop floor(n/4) scores at each end and average the rest; this is
+  ``scipy.stats.trim_mean(x, 0.25)``, which rliable (Agarwal et al. 2021) uses.
+  ``method="fractional"``: the mean of the empirical distribution restricted to its quantile
+  range [0.25, 0.75], boundary scores weighted by the fraction of their mass inside it.
+  Both agree when n is a multiple of 4 (e.g. IQM([1..8]) = mean(3, 4, 5, 6) = 4.5); for n = 5
+  "trim" averages the middle 3 scores, "fractional" weights them 0.3, 0.4, 0.3.
+  """
+  x = np.sort(np.asarray(x, dtype=np.float64), axis=axis)
+  x = np.moveaxis(x, axis, -1)
+  n = x.shape[-1]
+  if n == 0:
+    return np.full(x.shape[:-1], np.nan)
+  if method == "trim":
+    k = n // 4
+    return x[..., k:n - k].mean(axis=-1)
+  if method == "fractional":
+    i = np.arange(n)
+    # overlap of sample i's mass [i/n, (i+1)/n] with [1/4, 3/4], in units of 1/(4n), exact in integers
+    overlap = np.clip(np.minimum(4 * (i + 1), 3 * n) - np.maximum(4 * i, n), 0, None)
+    weights = overlap / (2.0 * n)  # the overlaps sum to 2n
+    return x @ weights
+  raise ValueError(f"iqm method must be one of {IQM_METHODS}, got {method!r}")
+
+
+def _as_rng(rng) -> np.random.Generator:
+  return rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+
+
+def stratified_bootstrap(strata: Sequence[Sequence[float]], statistic: Callable[..., np.ndarray] = iqm,
+                         reps: int = DEFAULT_BOOTSTRAP, rng=DEFAULT_SEED) -> np.ndarray:
+  """``reps`` bootstrap replicates of ``statistic`` of the pooled scores, each stratum (a task,
+  or a cell's seeds) resampled with replacement at its own size. ``statistic(x, axis=-1)`` maps
+  ``[reps, n]`` to ``[reps]``. Returns the replicates, shape ``[reps]``."""
+  rng = _as_rng(rng)
+  strata = [np.asarray(s, dtype=np.float64).ravel() for s in strata]
+  strata = [s for s in strata if s.size]
+  if not strata or reps < 1:
+    return np.full(max(reps, 0), np.nan)
+  samples = [s[rng.integers(0, s.size, size=(reps, s.size))] for s in strata]
+  return np.asarray(statistic(np.concatenate(samples, axis=1), axis=-1), dtype=np.float64)
+
+
+def bootstrap_ci(strata: Sequence[Sequence[float]], statistic: Callable[..., np.ndarray] = iqm,
+                 reps: int = DEFAULT_BOOTSTRAP, rng=DEFAULT_SEED,
+                 confidence: float = 0.95) -> tuple[float, float, float]:
+  """(point estimate, low, high): ``statistic`` of the pooled scores and the percentile interval
+  of its stratified bootstrap distribution (Agarwal et al. 2021). NaNs if there are no scores."""
+  pooled = np.concatenate([np.asarray(s, dtype=np.float64).ravel() for s in strata]) if strata else np.zeros(0)
+  if pooled.size == 0:
+    return (math.nan, math.nan, math.nan)
+  point = float(statistic(pooled, axis=-1))
+  if reps < 1:
+    return (point, math.nan, math.nan)
+  boots = stratified_bootstrap(strata, statistic, reps, rng)
+  tail = 100.0 * (1.0 - confidence) / 2.0
+  lo, hi = np.percentile(boots, [tail, 100.0 - tail])
+  return (point, float(lo), float(hi))
+
+
+def iqm_ci(scores: Sequence[float] | Sequence[Sequence[float]], reps: int = DEFAULT_BOOTSTRAP, rng=DEFAULT_SEED,
+           method: str = "trim", confidence: float = 0.95) -> tuple[float, float, float]:
+  """(IQM, low, high) with a stratified-bootstrap percentile interval. ``scores`` is one array
+  (one stratum, e.g. a cell's seeds) or a list of arrays (one per task)."""
+  scores = list(scores)
+  strata = scores if scores and np.ndim(scores[0]) >= 1 else [scores]
+  return bootstrap_ci(strata, lambda x, axis=-1: iqm(x, axis=axis, method=method), reps, rng, confidence)
+
+
+def sample_std(x) -> float:
+  """Standard deviation over seeds with ddof=1 (NaN for fewer than 2 seeds)."""
+  x = np.asarray(x, dtype=np.float64)
+  return float(np.std(x, ddof=1)) if x.size >= 2 else math.nan
+
+
+# ------------------------------------------------------------------------------------------------
+# Loading runs
+# ------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class SeedData:
+  env_steps: np.ndarray  # [epochs] env steps of every logged epoch
+  eval_steps: np.ndarray  # [evals] env steps of epochs with a finite eval_return, ascending
+  eval_returns: np.ndarray  # [evals]
+  source: str
+
+  @property
+  def steps_reached(self) -> int:
+    return int(self.env_steps.max()) if self.env_steps.size else 0
+
+
+@dataclasses.dataclass
+class Cell:
+  task: str
+  algo: str
+  parts: tuple[tuple[str, str], ...]  # distinguishing (field, value) pairs
+  budget: int
+  expected_seeds: set
+  seeds: dict = dataclasses.field(default_factory=dict)  # seed id -> SeedData
+  sources: list = dataclasses.field(default_factory=list)
+  notes: list = dataclasses.field(default_factory=list)
+
+  @property
+  def label(self) -> str:
+    return " ".join([self.algo] + [v if k == "grid" else f"{k}={v}" for k, v in self.parts])
+
+  @property
+  def steps_range(self) -> tuple[int, int]:
+    reached = [d.steps_reached for d in self.seeds.values()] or [0]
+    return min(reached), max(reached)
+
+  @property
+  def missing_seeds(self) -> list:
+    return sorted(self.expected_seeds - set(self.seeds))
+
+  @property
+  def complete(self) -> bool:
+    return bool(self.seeds) and not self.missing_seeds and self.steps_range[0] >= self.budget
+
+
+def _float(text) -> float:
+  if text is None:
+    return math.nan
+  text = str(text).strip()
+  if not text:
+    return math.nan
+  try:
+    return float(text)
+  except ValueError:
+    return math.nan
+
+
+def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
+  out = {}
+  for k, v in d.items():
+    key = f"{prefix}{k}"
+    if isinstance(v, dict):
+      out.update(_flatten(v, key + "."))
+    elif isinstance(v, list):
+      out[key] = tuple(tuple(x) if isinstance(x, list) else x for x in v)
+    else:
+      out[key] = v
+  return out
+
+
+def _value_text(v) -> str:
+  if isinstance(v, float):
+    return f"{v:g}"
+  if isinstance(v, (tuple, list)):
+    return ",".join(_value_text(x) for x in v)
+  return str(v)
+
+
+def _grid_value(text: str):
+  """A grid or hyperparameter column's text as a number where it is one."""
+  x = _float(text)
+  if math.isnan(x):
+    return text
+  return int(x) if x.is_integer() and "." not in text and "e" not in text.lower() else x
+
+
+def find_runs(root: str | os.PathLike, skip: Iterable[str | os.PathLike] = ()) -> list[Path]:
+  """Directories under ``root`` (itself included) holding a run's config.json, sorted."""
+  root = Path(root)
+  skip = {Path(s).resolve() for s in skip}
+  found = []
+  for dirpath, dirnames, filenames in os.walk(root):
+    here = Path(dirpath)
+    if here.resolve() in skip:
+      dirnames[:] = []
+      continue
+    dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
+    if "config.json" in filenames:
+      found.append(here)
+  return sorted(found)
+
+
+def _read_config(run: Path) -> dict | None:
+  try:
+    with open(run / "config.json") as f:
+      config = json.load(f)
+  except (OSError, json.JSONDecodeError):
+    return None
+  if not isinstance(config, dict) or not isinstance(config.get("task"), str) or not isinstance(config.get("algo"), str):
+    return None  # e.g. a sweep's own config
+  return config
+
+
+def _read_metrics(path: Path) -> tuple[list[str], list[dict]]:
+  try:
+    with open(path, newline="") as f:
+      reader = csv.DictReader(f)
+      rows = list(reader)
+      return list(reader.fieldnames or []), rows
+  except OSError:
+    return [], []
+
+
+def _run_units(run: Path, config: dict) -> list[tuple[dict, dict[Any, SeedData], set]]:
+  """One run directory's (flat config, {seed: SeedData}, expected seed ids) per grid point."""
+  config = dict(config)
+  grid_spec = config.get("grid")
+  if grid_spec is not None and not isinstance(grid_spec, (str, int, float, bool)):
+    config.pop("grid")  # a grid's specification, not one point's label
+  else:
+    grid_spec = None
+  flat = {k: v for k, v in _flatten(config).items()}
+  leaf_to_key = {}
+  for key in flat:
+    leaf_to_key.setdefault(key.rsplit(".", 1)[-1], []).append(key)
+  first = int(config.get("seed", 0) or 0)
+  expected = set(range(first, first + int(config.get("seeds", 1) or 1)))
+
+  columns, rows = _read_metrics(run / "metrics.csv")
+  # Columns that split one run into grid points: "grid", and config fields that vary by row.
+  group_cols = []
+  if "grid" in columns and len({r.get("grid", "") for r in rows}) > 0:
+    group_cols.append("grid")
+  for col in columns:
+    if col in ("seed", "epoch", "env_steps", "eval_return", "train_return", "grid"):
+      continue
+    keys = leaf_to_key.get(col, [col] if col in flat else [])
+    if len(keys) == 1 and len({r.get(col) for r in rows}) > 1:
+      group_cols.append(col)
+
+  groups: dict[tuple, list[dict]] = {}
+  for r in rows:
+    groups.setdefault(tuple(r.get(c, "") for c in group_cols), []).append(r)
+  if not groups:  # config.json but no metrics yet: a cell with no data, still reported
+    return [(flat, {}, expected)]
+
+  units = []
+  for values, group_rows in groups.items():
+    point = dict(flat)
+    for col, text in zip(group_cols, values):
+      if col == "grid":
+        g = _grid_value(text)
+        if isinstance(grid_spec, list) and isinstance(g, int) and 0 <= g < len(grid_spec):
+          element = grid_spec[g]
+          if isinstance(element, dict):
+            for k, v in _flatten(element).items():
+              keys = leaf_to_key.get(k.rsplit(".", 1)[-1], [])
+              point[keys[0] if len(keys) == 1 else k] = tuple(v) if isinstance(v, list) else v
+            continue
+          g = _value_text(element)
+        point["grid"] = _value_text(g)
+      else:
+        key = leaf_to_key.get(col, [col])[0]
+        point[key] = _grid_value(text)
+    by_seed: dict[Any, list[dict]] = {}
+    for r in group_rows:
+      s = _grid_value(r.get("seed", ""))
+      by_seed.setdefault(s, []).append(r)
+    seeds = {}
+    for s, srows in by_seed.items():
+      steps = np.array([_float(r.get("env_steps")) for r in srows])
+      evals = np.array([_float(r.get("eval_return")) for r in srows])
+      steps = np.where(np.isfinite(steps), steps, 0).astype(np.int64)
+      ok = np.isfinite(evals)
+      order = np.argsort(steps[ok], kind="stable")
+      seeds[s] = SeedData(env_steps=steps, eval_steps=steps[ok][order], eval_returns=evals[ok][order],
+                          source=str(run))
+    units.append((point, seeds, expected))
+  return units
+
+
+def load_cells(root: str | os.PathLike, skip: Iterable[str | os.PathLike] = (),
+               ignore_fields: Iterable[str] = IGNORED_CONFIG_FIELDS) -> list[Cell]:
+  """All cells under ``root``: runs grouped by (task, algo), labelled by the config fields (or
+  grid points) that differ between them; runs differing only in ``ignore_fields`` are merged."""
+  ignore = set(ignore_fields)
+  units = []  # (run, flat config, seeds, expected)
+  for run in find_runs(root, skip):
+    config = _read_config(run)
+    if config is None:
+      continue
+    for flat, seeds, expected in _run_units(run, config):
+      units.append((run, flat, seeds, expected))
+
+  by_pair: dict[tuple[str, str], list] = {}
+  for u in units:
+    by_pair.setdefault((u[1]["task"], u[1]["algo"]), []).append(u)
+
+  cells: dict[tuple, Cell] = {}
+  for (task, algo), group in by_pair.items():
+    keys = []
+    for _, flat, _, _ in group:
+      keys += [k for k in flat if k not in keys and k not in ignore and k not in ("task", "algo")]
+    differing = [k for k in keys if len({repr(flat.get(k)) for _, flat, _, _ in group}) > 1]
+    if "grid" in differing:
+      differing.remove("grid")
+      differing.insert(0, "grid")
+    leaves = [k.rsplit(".", 1)[-1] for k in differing]
+    names = [leaf if leaves.count(leaf) == 1 else k for k, leaf in zip(differing, leaves)]
+    for run, flat, seeds, expected in group:
+      parts = tuple((name, _value_text(flat.get(k))) for name, k in zip(names, differing))
+      budget = int(_float(flat.get("steps")) if flat.get("steps") is not None else 0)
+      key = (task, algo, parts, budget)
+      cell = cells.get(key)
+      if cell is None:
+        cell = cells[key] = Cell(task=task, algo=algo, parts=parts, budget=budget, expected_seeds=set())
+      cell.expected_seeds |= expected
+      if str(run) not in cell.sources:
+        cell.sources.append(str(run))
+      for s, data in seeds.items():
+        old = cell.seeds.get(s)
+        if old is not None:
+          keep = data if data.steps_reached > old.steps_reached else old
+          cell.notes.append(f"seed {s} found in both {old.source} and {data.source}; kept {keep.source}")
+          data = keep
+        cell.seeds[s] = data
+  return sorted(cells.values(), key=_cell_sort_key)
+
+
+def _algo_rank(algo: str) -> tuple:
+  return (ALGO_ORDER.index(algo), "") if algo in ALGO_ORDER else (len(ALGO_ORDER), algo)
+
+
+def _part_key(v: str) -> tuple:
+  x = _float(v)
+  return (0, x, "") if not math.isnan(x) else (1, 0.0, v)
+
+
+def _cell_sort_key(c: Cell) -> tuple:
+  return (_task_rank(c.task), _algo_rank(c.algo), tuple((k,) + _part_key(v) for k, v in c.parts), c.budget)
+
+
+def _task_rank(task: str) -> tuple:
+  tasks = paper_results.PAPER_TASKS
+  return (tasks.index(task), "") if task in tasks else (len(tasks), task)
+
+
+# ------------------------------------------------------------------------------------------------
+# Per-cell results
+# ------------------------------------------------------------------------------------------------
+
+
+def seed_score(data: SeedData, last_epochs: int) -> tuple[float, int]:
+  """(mean eval_return over the seed's last ``last_epochs`` evaluations, evaluations used)."""
+  if data.eval_returns.size == 0:
+    return math.nan, 0
+  tail = data.eval_returns[-max(1, last_epochs):]
+  return float(np.mean(tail)), int(tail.size)
+
+
+def _cell_rng(seed: int, cell: Cell) -> np.random.Generator:
+  """A generator for this cell alone: reproducible, and independent of which other cells exist."""
+  return np.random.default_rng([seed, zlib.crc32(cell.task.encode()), zlib.crc32(cell.label.encode()), cell.budget])
+
+
+def cell_results(cell: Cell, last_epochs: int = DEFAULT_LAST_EPOCHS, bootstrap: int = DEFAULT_BOOTSTRAP,
+                 seed: int = DEFAULT_SEED, iqm_method: str = "trim") -> dict[str, Any]:
+  seed_ids = sorted(cell.seeds, key=lambda s: (str(type(s)), s))
+  scored = {s: seed_score(cell.seeds[s], last_epochs) for s in seed_ids}
+  scores = np.array([scored[s][0] for s in seed_ids if np.isfinite(scored[s][0])])
+  lo_steps, hi_steps = cell.steps_range
+  point, ci_lo, ci_hi = iqm_ci(scores, reps=bootstrap, rng=_cell_rng(seed, cell), method=iqm_method)
+  paper = paper_results.paper_value(cell.task, cell.algo)
+  status = "complete" if cell.complete else "incomplete"
+  why = []
+  if not cell.seeds:
+    why.append("no metrics yet")
+  elif lo_steps < cell.budget:
+    why.append(f"steps {_steps_text(lo_steps)} of {_steps_text(cell.budget)}")
+  if cell.missing_seeds and cell.seeds:
+    why.append(f"{len(cell.seeds)} of {len(cell.expected_seeds | set(cell.seeds))} seeds")
+  unscored = [s for s in seed_ids if not np.isfinite(scored[s][0])]
+  if unscored:
+    why.append(f"{len(unscored)} seed(s) without an evaluation")
+  return {
+      "task": cell.task,
+      "algo": cell.algo,
+      "label": cell.label,
+      "parts": dict(cell.parts),
+      "seeds": int(scores.size),
+      "seeds_expected": len(cell.expected_seeds | set(cell.seeds)),
+      "seed_ids": seed_ids,
+      "steps_min": lo_steps,
+      "steps_max": hi_steps,
+      "budget": cell.budget,
+      "complete": cell.complete,
+      "status": status if not why else f"{status}: " + "; ".join(why),
+      "mean": float(np.mean(scores)) if scores.size else math.nan,
+      "std": sample_std(scores),
+      "iqm": point,
+      "iqm_lo": ci_lo,
+      "iqm_hi": ci_hi,
+      "scores": {s: scored[s] for s in seed_ids},
+      "paper_mean": paper[0] if paper else math.nan,
+      "paper_std": paper[1] if paper else math.nan,
+      "paper_budget": paper_results.paper_budget(cell.task) if paper else None,
+      "sources": list(cell.sources),
+      "notes": list(cell.notes),
+  }
+
+
+# ------------------------------------------------------------------------------------------------
+# Formatting
+# ------------------------------------------------------------------------------------------------
+
+
+def _num(x: float) -> str:
+  if x is None or not np.isfinite(x):
+    return "n/a"
+  return f"{x:.1f}" if abs(x) >= 1 or x == 0 else f"{x:.3g}"
+
+
+def _steps_text(s: int | None) -> str:
+  if s is None:
+    return "n/a"
+  s = int(s)
+  if s >= 1000:
+    return f"{s // 1000}k" if s % 1000 == 0 else f"{s / 1000:.1f}k"
+  return str(s)
+
+
+def mean_std_text(mean: float, std: float) -> str:
+  if not np.isfinite(mean):
+    return "n/a"
+  return f"{_num(mean)} ± {_num(std)}" if np.isfinite(std) else f"{_num(mean)} ± n/a"
+
+
+def iqm_text(point: float, lo: float, hi: float) -> str:
+  if not np.isfinite(point):
+    return "n/a"
+  return f"{_num(point)} [{_num(lo)}, {_num(hi)}]"
+
+
+INCOMPLETE_MARK = "†"
+
+
+def _csv_value(v) -> Any:
+  if isinstance(v, float) and not np.isfinite(v):
+    return ""
+  if isinstance(v, bool):
+    return int(v)
+  return v
+
+
+def _write_csv(path: Path, columns: list[str], rows: list[dict]) -> None:
+  out = io.StringIO()
+  writer = csv.DictWriter(out, fieldnames=columns, lineterminator="\n", extrasaction="ignore")
+  writer.writeheader()
+  for r in rows:
+    writer.writerow({k: _csv_value(r.get(k, "")) for k in columns})
+  _atomic_write(path, out.getvalue())
+
+
+def _atomic_write(path: Path, text: str) -> None:
+  tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+  with open(tmp, "w") as f:
+    f.write(text)
+  os.replace(tmp, path)
+
+
+WIDE_FIELDS = ("mean", "std", "iqm", "iqm_lo", "iqm_hi", "seeds", "seeds_expected", "steps_min", "steps_max",
+               "budget", "complete", "status")
+
+
+def _column_groups(results: list[dict]) -> list[tuple[str, list[str]]]:
+  """[(algo, [cell labels in order])], algorithms in the paper's order."""
+  groups: dict[str, list[str]] = {}
+  for r in results:
+    labels = groups.setdefault(r["algo"], [])
+    if r["label"] not in labels:
+      labels.append(r["label"])
+  return [(a, groups[a]) for a in sorted(groups, key=_algo_rank)]
+
+
+def _has_paper(algo: str, tasks: Iterable[str]) -> bool:
+  return any(paper_results.paper_value(t, algo) is not None for t in tasks)
+
+
+def write_tables(results: list[dict], out: Path, last_epochs: int, bootstrap: int, seed: int,
+                 iqm_method: str) -> dict[str, Path]:
+  tasks = sorted({r["task"] for r in results}, key=_task_rank)
+  groups = _column_groups(results)
+  by_key = {(r["task"], r["label"]): r for r in results}
+  paper_label = paper_results.LABEL
+
+  # --- results.csv: one row per task, one column group per cell (+ the paper's value per algo)
+  columns = ["task", "paper_task", "paper_budget"]
+  for algo, labels in groups:
+    for label in labels:
+      columns += [f"{label}:{f}" for f in WIDE_FIELDS]
+    if _has_paper(algo, tasks):
+      columns += [f"{algo}:{paper_label}:mean", f"{algo}:{paper_label}:std"]
+  rows = []
+  for task in tasks:
+    row = {"task": task, "paper_task": paper_results.paper_task_name(task) or "",
+           "paper_budget": paper_results.paper_budget(task) or ""}
+    for algo, labels in groups:
+      for label in labels:
+        r = by_key.get((task, label))
+        if r is not None:
+          row.update({f"{label}:{f}": r[f] for f in WIDE_FIELDS})
+      p = paper_results.paper_value(task, algo)
+      if p is not None:
+        row[f"{algo}:{paper_label}:mean"], row[f"{algo}:{paper_label}:std"] = p
+    rows.append(row)
+  paths = {"results_csv": out / "results.csv"}
+  _write_csv(paths["results_csv"], columns, rows)
+
+  # --- cells.csv / scores.csv: long form
+  cell_cols = ["task", "algo", "label", "seeds", "seeds_expected", "seed_ids", "steps_min", "steps_max", "budget",
+               "complete", "status", "mean", "std", "iqm", "iqm_lo", "iqm_hi", "paper_mean", "paper_std",
+               "paper_budget", "sources"]
+  paths["cells_csv"] = out / "cells.csv"
+  _write_csv(paths["cells_csv"], cell_cols,
+             [r | {"seed_ids": " ".join(map(str, r["seed_ids"])), "sources": " ".join(r["sources"]),
+                   "paper_budget": r["paper_budget"] or ""} for r in results])
+  score_rows = []
+  for r in results:
+    for s, (score, used) in r["scores"].items():
+      score_rows.append({"task": r["task"], "label": r["label"], "seed": s, "score": score, "evals_used": used})
+  paths["scores_csv"] = out / "scores.csv"
+  _write_csv(paths["scores_csv"], ["task", "label", "seed", "score", "evals_used"], score_rows)
+
+  # --- results.md
+  header = ["task", "paper budget"]
+  for algo, labels in groups:
+    for label in labels:
+      header += [f"{label} mean ± std", f"{label} IQM [95% CI]", f"{label} seeds, steps"]
+    if _has_paper(algo, tasks):
+      header.append(f"{algo} {paper_label}")
+  lines = ["# Results at the budget", "",
+           "| " + " | ".join(header) + " |", "| " + " | ".join("---" for _ in header) + " |"]
+  for task in tasks:
+    cells = [task, _steps_text(paper_results.paper_budget(task)) if paper_results.paper_budget(task) else "—"]
+    for algo, labels in groups:
+      for label in labels:
+        r = by_key.get((task, label))
+        if r is None:
+          cells += ["—", "—", "—"]
+          continue
+        mark = "" if r["complete"] else f" {INCOMPLETE_MARK}"
+        lo, hi = r["steps_min"], r["steps_max"]
+        steps = _steps_text(lo) if lo == hi else f"{_steps_text(lo)}–{_steps_text(hi)}"
+        where = f"{r['seeds']}/{r['seeds_expected']} seeds, {steps} of {_steps_text(r['budget'])}"
+        if not r["complete"]:
+          where += " (incomplete)"
+        cells += [mean_std_text(r["mean"], r["std"]) + mark, iqm_text(r["iqm"], r["iqm_lo"], r["iqm_hi"]) + mark,
+                  where]
+      if _has_paper(algo, tasks):
+        p = paper_results.paper_value(task, algo)
+        cells.append(mean_std_text(*p) if p else "—")
+    lines.append("| " + " | ".join(cells) + " |")
+  iqm_desc = ("scipy.stats.trim_mean(scores, 0.25), as in rliable: floor(n/4) scores dropped at each end"
+              if iqm_method == "trim" else
+              "mean over the quantile range [0.25, 0.75], boundary scores fractionally weighted")
+  lines += [
+      "",
+      f"Score of a seed: the mean eval_return (undiscounted return of deterministic evaluation episodes) over "
+      f"its last {last_epochs} evaluations, i.e. at the budget (or at the last step reached, for incomplete "
+      f"cells). mean ± std: over seeds, sample std (ddof=1). IQM: interquartile mean over seeds ({iqm_desc}), "
+      f"with a 95% percentile interval from a stratified bootstrap ({bootstrap} resamples of the seeds with "
+      f"replacement, seed {seed}). \"seeds, steps\": seeds scored / configured, env steps per seed reached of "
+      f"the configured budget.",
+      f"{INCOMPLETE_MARK} incomplete: fewer steps than the configured budget or fewer seeds than configured; "
+      f"these are not final results.",
+      f"{paper_label}: {paper_results.SOURCE}; the paper's tasks differ from these Brax MJX tasks "
+      f"(observations, dynamics), so absolute values compare only loosely.",
+  ]
+  incomplete = [r for r in results if not r["complete"]]
+  if incomplete:
+    lines += ["", "## Incomplete cells", ""]
+    lines += [f"- {r['task']} / {r['label']}: {r['status']}" for r in incomplete]
+  notes = [(r, n) for r in results for n in r["notes"]]
+  if notes:
+    lines += ["", "## Notes", ""] + [f"- {r['task']} / {r['label']}: {n}" for r, n in notes]
+  paths["results_md"] = out / "results.md"
+  _atomic_write(paths["results_md"], "\n".join(lines) + "\n")
+  return paths
+
+
+# ------------------------------------------------------------------------------------------------
+# Learning curves
+# ------------------------------------------------------------------------------------------------
+
+
+def curve(cell: Cell) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+  """(env steps, mean, std, seeds counted) of the eval return over the cell's seeds, at every env
+  step where any seed has an evaluation (std with ddof=1; 0 where one seed has a value)."""
+  seeds = [d for d in cell.seeds.values() if d.eval_steps.size]
+  if not seeds:
+    z = np.zeros(0)
+    return z, z, z, z
+  steps = np.unique(np.concatenate([d.eval_steps for d in seeds]))
+  table = np.full((len(seeds), steps.size), np.nan)
+  for i, d in enumerate(seeds):
+    # last evaluation logged at each step (duplicates would be a rerun's rows)
+    idx = np.searchsorted(steps, d.eval_steps)
+    table[i, idx] = d.eval_returns
+  count = np.isfinite(table).sum(axis=0)
+  mean = np.nansum(table, axis=0) / count
+  dev = np.where(np.isfinite(table), table - mean, 0.0)
+  var = np.where(count > 1, (dev**2).sum(axis=0) / np.maximum(count - 1, 1), 0.0)
+  return steps, mean, np.sqrt(var), count
+
+
+def plot_task(task: str, cells: list[Cell], results: dict[str, dict], path: Path) -> Path:
+  import matplotlib
+
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  from matplotlib.lines import Line2D
+
+  fig, ax = plt.subplots(figsize=(7.5, 4.8), dpi=120)
+  colors = plt.get_cmap("tab10" if len(cells) <= 10 else "tab20")
+  paper_drawn = set()
+  for i, cell in enumerate(cells):
+    color = colors(i % colors.N)
+    r = results[cell.label]
+    steps, mean, std, _ = curve(cell)
+    label = f"{cell.label} (n={len(cell.seeds)})"
+    if not cell.complete:
+      label += f" incomplete: {_steps_text(cell.steps_range[0])}/{_steps_text(cell.budget)}"
+    if steps.size:
+      ax.plot(steps, mean, color=color, lw=1.4, label=label)
+      ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.2, lw=0)
+    else:
+      ax.plot([], [], color=color, label=label + " (no evaluations)")
+    p = paper_results.paper_value(task, cell.algo)
+    if p is not None and cell.algo not in paper_drawn:
+      paper_drawn.add(cell.algo)
+      ax.errorbar([paper_results.paper_budget(task)], [p[0]], yerr=[p[1]], color=color, marker="x",
+                  ms=7, capsize=3, lw=1, zorder=5)
+    del r
+  handles, labels = ax.get_legend_handles_labels()
+  if paper_drawn:
+    handles.append(Line2D([], [], color="0.4", marker="x", ls="none"))
+    labels.append(f"{paper_results.LABEL}, Table 3 at its budget")
+  ax.legend(handles, labels, fontsize=8, loc="best")
+  counts = sorted({len(c.seeds) for c in cells})
+  n_text = f"{counts[0]}" if len(counts) == 1 else f"{counts[0]}–{counts[-1]}"
+  name = paper_results.paper_task_name(task)
+  ax.set_title(f"{task}{f' (paper: {name})' if name else ''}: mean ± 1 std over {n_text} seed(s)")
+  ax.set_xlabel("env steps (per seed)")
+  ax.set_ylabel("eval return")
+  ax.grid(alpha=0.3)
+  fig.tight_layout()
+  tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.png")
+  fig.savefig(tmp, format="png")
+  plt.close(fig)
+  os.replace(tmp, path)
+  return path
+
+
+def _safe_name(task: str) -> str:
+  return "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in task) or "task"
+
+
+# ------------------------------------------------------------------------------------------------
+# API and CLI
+# ------------------------------------------------------------------------------------------------
+
+
+def report(run_dir: str | os.PathLike, out_dir: str | os.PathLike | None = None,
+           last_epochs: int = DEFAULT_LAST_EPOCHS, bootstrap: int = DEFAULT_BOOTSTRAP, seed: int = DEFAULT_SEED,
+           iqm_method: str = "trim", plots: bool = True,
+           ignore_fields: Iterable[str] = IGNORED_CONFIG_FIELDS) -> dict[str, Any]:
+  """Writes the report of every run under ``run_dir`` into ``out_dir`` (default run_dir/report).
+
+  Returns {"out_dir", "results_md", "results_csv", "cells_csv", "scores_csv", "plots" {task: path},
+  "cells" [per-cell result dicts], "incomplete" ["task / label", ...], "summary" (text)}.
+  Raises FileNotFoundError if no run is found.
+  """
+  if last_epochs < 1:
+    raise ValueError(f"last_epochs must be >= 1, got {last_epochs}")
+  if iqm_method not in IQM_METHODS:
+    raise ValueError(f"iqm_method must be one of {IQM_METHODS}, got {iqm_method!r}")
+  run_dir = Path(run_dir)
+  out = Path(out_dir) if out_dir is not None else run_dir / "report"
+  cells = load_cells(run_dir, skip=[out], ignore_fields=ignore_fields)
+  if not cells:
+    raise FileNotFoundError(f"no run (config.json with task and algo) found under {run_dir}")
+  out.mkdir(parents=True, exist_ok=True)
+  results = [cell_results(c, last_epochs, bootstrap, seed, iqm_method) for c in cells]
+  paths = write_tables(results, out, last_epochs, bootstrap, seed, iqm_method)
+
+  plot_paths = {}
+  if plots:
+    for task in sorted({c.task for c in cells}, key=_task_rank):
+      task_cells = [c for c in cells if c.task == task]
+      task_results = {r["label"]: r for r in results if r["task"] == task}
+      plot_paths[task] = plot_task(task, task_cells, task_results, out / f"{_safe_name(task)}.png")
+
+  incomplete = [f"{r['task']} / {r['label']} ({r['status']})" for r in results if not r["complete"]]
+  tasks = {c.task for c in cells}
+  lines = [f"report of {run_dir}: {len(cells)} cell(s) over {len(tasks)} task(s), "
+           f"{len(cells) - len(incomplete)} complete, {len(incomplete)} incomplete"]
+  lines += [f"  incomplete: {x}" for x in incomplete]
+  lines += [f"  {paths['results_md']}", f"  {paths['results_csv']}", f"  {paths['cells_csv']}",
+            f"  {paths['scores_csv']}"]
+  lines += [f"  {p}" for p in plot_paths.values()]
+  return {"out_dir": out, **paths, "plots": plot_paths, "cells": results, "incomplete": incomplete,
+          "summary": "\n".join(lines)}
+
+
+def add_arguments(parser) -> None:
+  parser.add_argument("run_dir", metavar="RUN_DIR", help="a run directory or a sweep directory (searched recursively)")
+  parser.add_argument("--out", default=None, help="output directory (default: RUN_DIR/report)")
+  parser.add_argument("--last-epochs", type=int, default=DEFAULT_LAST_EPOCHS, metavar="K",
+                      help="a seed's score is its mean eval return over its last K evaluations "
+                           f"(default: {DEFAULT_LAST_EPOCHS})")
+  parser.add_argument("--bootstrap", type=int, default=DEFAULT_BOOTSTRAP, metavar="REPS",
+                      help=f"bootstrap resamples for the IQM's 95%% interval (default: {DEFAULT_BOOTSTRAP})")
+  parser.add_argument("--seed", type=int, default=DEFAULT_SEED, help=f"bootstrap RNG seed (default: {DEFAULT_SEED})")
+  parser.add_argument("--iqm", dest="iqm_method", choices=IQM_METHODS, default="trim",
+                      help="trim: scipy.stats.trim_mean(x, 0.25) as rliable; fractional: exact quantile-range "
+                           "mean with fractional boundary weights (default: trim)")
+  parser.add_argument("--no-plots", action="store_true", help="tables only")
+
+
+def run(ns) -> int:
+  try:
+    result = report(ns.run_dir, ns.out, last_epochs=ns.last_epochs, bootstrap=ns.bootstrap, seed=ns.seed,
+                    iqm_method=getattr(ns, "iqm_method", "trim"), plots=not getattr(ns, "no_plots", False))
+  except (FileNotFoundError, ValueError) as e:
+    print(f"mqes-jax report: error: {e}", file=sys.stderr)
+    return 1
+  print(result["summary"])
+  return 0
