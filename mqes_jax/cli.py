@@ -60,20 +60,11 @@ def _add_dataclass_flags(parser, cls, group_name: str | None = None):
         help=f"{docs.get(f.name, '')} (default: {default})")
 
 
-def _config_from_args(ns: argparse.Namespace, base=None):
-  from mqes_jax.config import LearningHyperparams, TrainConfig
-  from mqes_jax.exploration import ExplorationSettings
+def _config_from_args(ns: argparse.Namespace):
+  from mqes_jax.config import config_from_flat, flat_field_names
 
-  given = vars(ns)
-  base = base or TrainConfig()
-
-  def pick(cls, obj):
-    names = {f.name for f in dataclasses.fields(cls)}
-    return {k: v for k, v in given.items() if k in names and not dataclasses.is_dataclass(getattr(obj, k))}
-
-  learning = base.learning.replace(**pick(LearningHyperparams, base.learning))
-  exploration = base.exploration.replace(**pick(ExplorationSettings, base.exploration))
-  return dataclasses.replace(base, **pick(TrainConfig, base), learning=learning, exploration=exploration)
+  names = flat_field_names()
+  return config_from_flat({k: v for k, v in vars(ns).items() if k in names})
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -156,3 +156,26 @@ def field_docs(cls) -> dict[str, str]:
         and isinstance(nxt.value.value, str)):
       docs[node.target.id] = " ".join(nxt.value.value.split())
   return docs
+
+
+def flat_field_names() -> dict[str, str]:
+  """Every settable name, flattened as on the command line, and the group it belongs to."""
+  names = {f.name: "run" for f in dataclasses.fields(TrainConfig) if f.name not in ("learning", "exploration")}
+  names |= {f.name: "learning" for f in dataclasses.fields(LearningHyperparams)}
+  names |= {f.name: "exploration" for f in dataclasses.fields(ExplorationSettings)}
+  return names
+
+
+def config_from_flat(overrides: dict[str, Any], base: TrainConfig | None = None) -> TrainConfig:
+  """``base`` with flat overrides (``{"steps": 1000, "beta": 2.0}``); unknown names are refused."""
+  base = base or TrainConfig()
+  where = flat_field_names()
+  unknown = sorted(set(overrides) - set(where))
+  if unknown:
+    raise ValueError(f"unknown setting(s) {', '.join(map(repr, unknown))}; valid: {', '.join(sorted(where))}")
+  pick = lambda group: {k: v for k, v in overrides.items() if where[k] == group}
+  run = pick("run")
+  if "hidden_sizes" in run:
+    run["hidden_sizes"] = tuple(run["hidden_sizes"])
+  return dataclasses.replace(base, **run, learning=base.learning.replace(**pick("learning")),
+                             exploration=base.exploration.replace(**pick("exploration")))

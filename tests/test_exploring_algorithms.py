@@ -1,0 +1,106 @@
+"""OAC, DOAC, MQES_G and MQES_Q in the one training loop, and the public mqes_action API."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mqes_jax
+from mqes_jax.config import TrainConfig
+from mqes_jax.exploration import DIAGNOSTIC_KEYS
+from mqes_jax.runner import train_run
+
+BASE = TrainConfig(task="point_mass", steps=400, warmup_steps=200, hidden_sizes=(16, 16), batch_size=32,
+                   epochs_per_chunk=4, seeds=2, num_quantiles=5)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+  out = {}
+  for algo in ("oac", "doac", "mqes_g", "mqes_q"):
+    d = tmp_path_factory.mktemp(algo)
+    out[algo] = (d, train_run(dataclasses.replace(BASE, algo=algo), d, progress=False))
+  return out
+
+
+@pytest.mark.parametrize("algo", ["oac", "doac", "mqes_g", "mqes_q"])
+def test_short_runs_have_finite_losses_and_log_diagnostics(runs, algo):
+  rows = runs[algo][1]["rows"]
+  learning = [r for r in rows if r["epoch"] > BASE.warmup_epochs]
+  assert learning
+  for r in learning:
+    for k in ("critic_loss", "actor_loss", "eval_return", *DIAGNOSTIC_KEYS):
+      assert np.isfinite(r[k]), (algo, k, r)
+  for r in rows:
+    if r["epoch"] <= BASE.warmup_epochs:  # warm-up: unshifted policy, no diagnostics
+      assert r["shift_sigma_norm"] != r["shift_sigma_norm"]
+  shift = np.array([r["shift_sigma_norm"] for r in learning])
+  ratio = {"oac": np.sqrt(2 * BASE.exploration.oac_delta)}.get(algo, BASE.exploration.exploration_ratio)
+  assert np.all(shift <= ratio * (1 + 1e-4)) and np.all(shift > 0)
+  if algo in ("oac", "doac"):  # a single direction: the KL constraint is met with equality
+    np.testing.assert_allclose(shift, ratio, rtol=1e-3)
+
+
+def test_mqes_with_zero_exploration_ratio_is_exactly_dsac(tmp_path):
+  cfg = dataclasses.replace(BASE, steps=300, seeds=1)
+  dsac = train_run(dataclasses.replace(cfg, algo="dsac"), tmp_path / "dsac", progress=False)["rows"]
+  zero = dataclasses.replace(cfg, algo="mqes_g", exploration=cfg.exploration.replace(exploration_ratio=0.0))
+  mqes = train_run(zero, tmp_path / "mqes", progress=False)["rows"]
+  for a, b in zip(dsac, mqes):
+    for k in ("eval_return", "train_return", "critic_loss", "actor_loss", "alpha"):
+      assert a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]), (k, a[k], b[k])
+
+
+def test_mqes_action_api(runs):
+  run_dir = runs["mqes_q"][0]
+  params = mqes_jax.load_params(run_dir)
+  assert params.algo == "mqes_q" and params.exploration.variant == "gaussian"  # run variant wins at act time
+  obs = jax.random.normal(jax.random.key(3), (6, params.obs_size))
+  key = jax.random.key(7)
+
+  eager = mqes_jax.mqes_action(params, obs[0], key)
+  jitted = jax.jit(mqes_jax.mqes_action)(params, obs[0], key)
+  np.testing.assert_allclose(eager, jitted, atol=1e-6)
+  assert eager.shape == (params.action_size,) and np.all(np.abs(eager) <= 1)
+  np.testing.assert_array_equal(jax.jit(mqes_jax.mqes_action)(params, obs[0], key), jitted)  # deterministic
+  assert not np.allclose(mqes_jax.mqes_action(params, obs[0], jax.random.key(8)), eager)  # differs by key
+
+  keys = jax.random.split(key, 6)
+  vmapped = jax.jit(jax.vmap(mqes_jax.mqes_action, in_axes=(None, 0, 0)))(params, obs, keys)
+  rows = np.stack([mqes_jax.mqes_action(params, o, k) for o, k in zip(obs, keys)])
+  np.testing.assert_allclose(vmapped, rows, atol=1e-6)
+  assert mqes_jax.mqes_action(params, obs, key).shape == (6, params.action_size)  # batch in, batch out
+
+  def rollout(params, key):  # inside another agent's own scan
+    def step(carry, k):
+      o = carry
+      a = mqes_jax.mqes_action(params, o, k)
+      return jnp.concatenate([o[2:], a]), a
+    return jax.lax.scan(step, obs[0], jax.random.split(key, 5))[1]
+
+  actions = jax.jit(rollout)(params, key)
+  assert actions.shape == (5, params.action_size) and np.all(np.isfinite(actions))
+
+  # The MQES action is the policy sample at a shifted mean: with ratio 0 it is the plain action.
+  plain = dataclasses.replace(params, exploration=params.exploration.replace(exploration_ratio=0.0))
+  k_shift, k_noise = jax.random.split(key)
+  del k_shift
+  mu, sigma = mqes_jax.acting._nets(params).actor_apply(params.actor, obs[0])
+  np.testing.assert_allclose(mqes_jax.mqes_action(plain, obs[0], key),
+                             jnp.tanh(mu + sigma * jax.random.normal(k_noise, mu.shape)), atol=1e-6)
+
+
+def test_load_params_picks_seeds_and_refuses_unknown(runs):
+  run_dir = runs["mqes_g"][0]
+  p0, p1 = mqes_jax.load_params(run_dir, seed=0), mqes_jax.load_params(run_dir, seed=1)
+  assert not np.allclose(jax.tree.leaves(p0.actor)[0], jax.tree.leaves(p1.actor)[0])
+  with pytest.raises(ValueError, match=r"its seeds: \[0, 1\]"):
+    mqes_jax.load_params(run_dir, seed=9)
+
+
+def test_mqes_action_refuses_scalar_critics(runs):
+  params = mqes_jax.load_params(runs["oac"][0])
+  with pytest.raises(ValueError, match="quantile critics"):
+    mqes_jax.mqes_action(params, jnp.zeros(params.obs_size), jax.random.key(0))
