@@ -10,6 +10,7 @@ Typed PRNG keys are stored as their raw ``key_data`` and re-wrapped on restore.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -22,12 +23,30 @@ def _is_key(x) -> bool:
   return hasattr(x, "dtype") and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
-def keys_to_data(tree):
-  return jax.tree.map(lambda x: jax.random.key_data(x) if _is_key(x) else x, tree)
+def keys_to_data(tree) -> dict[str, Any]:
+  """The tree as a flat dict {path: array} that orbax can store: typed keys become their raw
+  key_data, and zero-size leaves (MJX keeps some) are left out and rebuilt on restore."""
+  flat = {}
+  for path, x in jax.tree_util.tree_flatten_with_path(tree)[0]:
+    if math.prod(x.shape) == 0:
+      continue
+    flat[jax.tree_util.keystr(path)] = jax.random.key_data(x) if _is_key(x) else x
+  return flat
 
 
-def data_to_keys(tree, like):
-  return jax.tree.map(lambda x, ref: jax.random.wrap_key_data(x) if _is_key(ref) else x, tree, like)
+def data_to_keys(flat: dict[str, Any], like):
+  """Inverse of ``keys_to_data``, shaped like ``like``."""
+  leaves, treedef = jax.tree_util.tree_flatten_with_path(like)
+  out = []
+  for path, ref in leaves:
+    name = jax.tree_util.keystr(path)
+    if name not in flat:
+      out.append(jnp.zeros(ref.shape, ref.dtype))
+    elif _is_key(ref):
+      out.append(jax.random.wrap_key_data(flat[name]))
+    else:
+      out.append(flat[name])
+  return jax.tree_util.tree_unflatten(treedef, out)
 
 
 def _abstract(tree):
@@ -53,7 +72,7 @@ def save(run_dir, epochs_done: int, states) -> None:
         epochs_done,
         args=ocp.args.Composite(
             state=ocp.args.StandardSave(keys_to_data(states)),
-            params=ocp.args.StandardSave(acting_params(states)),
+            params=ocp.args.StandardSave(keys_to_data(acting_params(states))),
         ),
     )
     manager.wait_until_finished()
@@ -82,5 +101,6 @@ def restore_acting_params(run_dir, like_params) -> dict[str, Any]:
     step = manager.latest_step()
     if step is None:
       raise FileNotFoundError(f"no checkpoint under {run_dir}/checkpoints")
-    restored = manager.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore(_abstract(like_params))))
-  return restored["params"]
+    abstract = jax.eval_shape(keys_to_data, like_params)
+    restored = manager.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore(abstract)))
+  return data_to_keys(restored["params"], like_params)

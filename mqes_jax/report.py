@@ -36,7 +36,7 @@ import numpy as np
 
 from mqes_jax import paper_results
 
-HELP = "learning curves (PNG) and results tables (mean +- std, IQM with bootstrap CI, paper's Table 3) of a run or sweep"
+HELP = "learning curves (PNG) and results tables (mean +- std, IQM + bootstrap CI, paper's Table 3) of a run or sweep"
 
 DEFAULT_LAST_EPOCHS = 10
 DEFAULT_BOOTSTRAP = 2000
@@ -202,7 +202,12 @@ def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
   return out
 
 
+_MISSING = object()
+
+
 def _value_text(v) -> str:
+  if v is _MISSING:
+    return "<missing>"
   if isinstance(v, float):
     return f"{v:g}"
   if isinstance(v, (tuple, list)):
@@ -255,61 +260,84 @@ def _read_metrics(path: Path) -> tuple[list[str], list[dict]]:
     return [], []
 
 
-def _run_units(run: Path, config: dict) -> list[tuple[dict, dict[Any, SeedData], set]]:
-  """One run directory's (flat config, {seed: SeedData}, expected seed ids) per grid point."""
+def _run_units(run: Path, config: dict) -> list[tuple[dict, dict[Any, SeedData], set, list]]:
+  """One run directory's (flat config, {seed: SeedData}, expected seed ids, grid keys) per grid point.
+
+  The runner writes a grid run as config.json with ``"grid": [{"exploration_ratio": 0.4}, ...]``
+  and metrics.csv with one column per grid field; a ``grid`` column of labels (or of indices into
+  the config's grid) is read too, as are config-field columns that vary by row. A grid point's
+  fields always appear in its cell's label."""
   config = dict(config)
   grid_spec = config.get("grid")
   if grid_spec is not None and not isinstance(grid_spec, (str, int, float, bool)):
     config.pop("grid")  # a grid's specification, not one point's label
   else:
     grid_spec = None
-  flat = {k: v for k, v in _flatten(config).items()}
-  leaf_to_key = {}
+  points = [p for p in grid_spec if isinstance(p, dict)] if isinstance(grid_spec, list) else []
+  flat = _flatten(config)
+  leaf_to_key: dict[str, list[str]] = {}
   for key in flat:
     leaf_to_key.setdefault(key.rsplit(".", 1)[-1], []).append(key)
+
+  def key_of(name: str) -> str:
+    keys = leaf_to_key.get(name.rsplit(".", 1)[-1], [])
+    return name if name in flat else keys[0] if len(keys) == 1 else name
+
   first = int(config.get("seed", 0) or 0)
   expected = set(range(first, first + int(config.get("seeds", 1) or 1)))
 
   columns, rows = _read_metrics(run / "metrics.csv")
-  # Columns that split one run into grid points: "grid", and config fields that vary by row.
-  group_cols = []
-  if "grid" in columns and len({r.get("grid", "") for r in rows}) > 0:
-    group_cols.append("grid")
-  for col in columns:
-    if col in ("seed", "epoch", "env_steps", "eval_return", "train_return", "grid"):
-      continue
-    keys = leaf_to_key.get(col, [col] if col in flat else [])
-    if len(keys) == 1 and len({r.get(col) for r in rows}) > 1:
-      group_cols.append(col)
+  if "grid" in columns:  # a column of labels names the points by itself
+    group_cols = ["grid"]
+  else:
+    spec_names = []
+    for p in points:
+      spec_names += [k for k in p if k not in spec_names]
+    group_cols = [c for c in spec_names if c in columns]
+    for col in columns:
+      if col in group_cols or col in ("seed", "epoch", "env_steps", "eval_return", "train_return"):
+        continue
+      if key_of(col) in flat and len({r.get(col) for r in rows}) > 1:
+        group_cols.append(col)
+
+  def apply_point(point: dict, values: dict) -> list[str]:
+    forced = []
+    for k, v in _flatten(values).items():
+      key = key_of(k)
+      point[key] = tuple(v) if isinstance(v, list) else v
+      forced.append(key)
+    return forced
+
+  if not rows:  # config.json but no metrics yet: cells with no data, still reported
+    units = []
+    for values in points or [{}]:
+      point = dict(flat)
+      units.append((point, {}, expected, apply_point(point, values)))
+    return units
 
   groups: dict[tuple, list[dict]] = {}
   for r in rows:
     groups.setdefault(tuple(r.get(c, "") for c in group_cols), []).append(r)
-  if not groups:  # config.json but no metrics yet: a cell with no data, still reported
-    return [(flat, {}, expected)]
-
   units = []
   for values, group_rows in groups.items():
-    point = dict(flat)
+    point, forced = dict(flat), []
     for col, text in zip(group_cols, values):
       if col == "grid":
         g = _grid_value(text)
         if isinstance(grid_spec, list) and isinstance(g, int) and 0 <= g < len(grid_spec):
           element = grid_spec[g]
           if isinstance(element, dict):
-            for k, v in _flatten(element).items():
-              keys = leaf_to_key.get(k.rsplit(".", 1)[-1], [])
-              point[keys[0] if len(keys) == 1 else k] = tuple(v) if isinstance(v, list) else v
+            forced += apply_point(point, element)
             continue
-          g = _value_text(element)
+          g = element
         point["grid"] = _value_text(g)
+        forced.append("grid")
       else:
-        key = leaf_to_key.get(col, [col])[0]
-        point[key] = _grid_value(text)
+        point[key_of(col)] = _grid_value(text)
+        forced.append(key_of(col))
     by_seed: dict[Any, list[dict]] = {}
     for r in group_rows:
-      s = _grid_value(r.get("seed", ""))
-      by_seed.setdefault(s, []).append(r)
+      by_seed.setdefault(_grid_value(r.get("seed", "")), []).append(r)
     seeds = {}
     for s, srows in by_seed.items():
       steps = np.array([_float(r.get("env_steps")) for r in srows])
@@ -319,7 +347,7 @@ def _run_units(run: Path, config: dict) -> list[tuple[dict, dict[Any, SeedData],
       order = np.argsort(steps[ok], kind="stable")
       seeds[s] = SeedData(env_steps=steps, eval_steps=steps[ok][order], eval_returns=evals[ok][order],
                           source=str(run))
-    units.append((point, seeds, expected))
+    units.append((point, seeds, expected, forced))
   return units
 
 
@@ -328,13 +356,13 @@ def load_cells(root: str | os.PathLike, skip: Iterable[str | os.PathLike] = (),
   """All cells under ``root``: runs grouped by (task, algo), labelled by the config fields (or
   grid points) that differ between them; runs differing only in ``ignore_fields`` are merged."""
   ignore = set(ignore_fields)
-  units = []  # (run, flat config, seeds, expected)
+  units = []  # (run, flat config, seeds, expected, grid keys)
   for run in find_runs(root, skip):
     config = _read_config(run)
     if config is None:
       continue
-    for flat, seeds, expected in _run_units(run, config):
-      units.append((run, flat, seeds, expected))
+    for flat, seeds, expected, forced in _run_units(run, config):
+      units.append((run, flat, seeds, expected, forced))
 
   by_pair: dict[tuple[str, str], list] = {}
   for u in units:
@@ -342,17 +370,18 @@ def load_cells(root: str | os.PathLike, skip: Iterable[str | os.PathLike] = (),
 
   cells: dict[tuple, Cell] = {}
   for (task, algo), group in by_pair.items():
-    keys = []
-    for _, flat, _, _ in group:
-      keys += [k for k in flat if k not in keys and k not in ignore and k not in ("task", "algo")]
-    differing = [k for k in keys if len({repr(flat.get(k)) for _, flat, _, _ in group}) > 1]
-    if "grid" in differing:
-      differing.remove("grid")
-      differing.insert(0, "grid")
-    leaves = [k.rsplit(".", 1)[-1] for k in differing]
-    names = [leaf if leaves.count(leaf) == 1 else k for k, leaf in zip(differing, leaves)]
-    for run, flat, seeds, expected in group:
-      parts = tuple((name, _value_text(flat.get(k))) for name, k in zip(names, differing))
+    keys = list(dict.fromkeys(k for u in group for k in list(u[1]) + u[4] if k not in ("task", "algo")))
+    forced_any = {k for u in group for k in u[4]}
+    label_keys = [k for k in keys if k in forced_any or (
+        k not in ignore and len({_value_text(u[1].get(k, _MISSING)) for u in group}) > 1)]
+    if "grid" in label_keys:
+      label_keys.remove("grid")
+      label_keys.insert(0, "grid")
+    leaves = [k.rsplit(".", 1)[-1] for k in label_keys]
+    names = [leaf if leaves.count(leaf) == 1 else k for k, leaf in zip(label_keys, leaves)]
+    for run, flat, seeds, expected, forced in group:
+      parts = tuple((name, _value_text(flat[k])) for name, k in zip(names, label_keys)
+                    if k in flat and not (k == "grid" and flat[k] in (None, "")))
       budget = int(_float(flat.get("steps")) if flat.get("steps") is not None else 0)
       key = (task, algo, parts, budget)
       cell = cells.get(key)
@@ -458,10 +487,13 @@ def cell_results(cell: Cell, last_epochs: int = DEFAULT_LAST_EPOCHS, bootstrap: 
 # ------------------------------------------------------------------------------------------------
 
 
-def _num(x: float) -> str:
+def _num(x: float, like: float | None = None) -> str:
+  """1 decimal, as the paper's Table 3; 3 significant digits for small values. ``like``: format as
+  that number would be (so that a std or an interval reads at its mean's precision)."""
   if x is None or not np.isfinite(x):
     return "n/a"
-  return f"{x:.1f}" if abs(x) >= 1 or x == 0 else f"{x:.3g}"
+  ref = x if like is None or not np.isfinite(like) else like
+  return f"{x:.1f}" if abs(ref) >= 1 or ref == 0 else f"{x:.3g}"
 
 
 def _steps_text(s: int | None) -> str:
@@ -476,13 +508,13 @@ def _steps_text(s: int | None) -> str:
 def mean_std_text(mean: float, std: float) -> str:
   if not np.isfinite(mean):
     return "n/a"
-  return f"{_num(mean)} ± {_num(std)}" if np.isfinite(std) else f"{_num(mean)} ± n/a"
+  return f"{_num(mean)} ± {_num(std, like=mean)}"
 
 
 def iqm_text(point: float, lo: float, hi: float) -> str:
   if not np.isfinite(point):
     return "n/a"
-  return f"{_num(point)} [{_num(lo)}, {_num(hi)}]"
+  return f"{_num(point)} [{_num(lo, like=point)}, {_num(hi, like=point)}]"
 
 
 INCOMPLETE_MARK = "†"
@@ -663,37 +695,42 @@ def plot_task(task: str, cells: list[Cell], results: dict[str, dict], path: Path
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
   from matplotlib.lines import Line2D
+  from matplotlib.ticker import FuncFormatter
 
   fig, ax = plt.subplots(figsize=(7.5, 4.8), dpi=120)
+  # the paper's points only where they fall inside our runs' range (no rescaling for short runs)
+  paper_x = paper_results.paper_budget(task)
+  x_max = max([c.budget for c in cells] + [c.steps_range[1] for c in cells])
+  show_paper = paper_x is not None and paper_x <= 1.05 * x_max
   colors = plt.get_cmap("tab10" if len(cells) <= 10 else "tab20")
   paper_drawn = set()
   for i, cell in enumerate(cells):
     color = colors(i % colors.N)
-    r = results[cell.label]
     steps, mean, std, _ = curve(cell)
     label = f"{cell.label} (n={len(cell.seeds)})"
     if not cell.complete:
-      label += f" incomplete: {_steps_text(cell.steps_range[0])}/{_steps_text(cell.budget)}"
+      label += f" {INCOMPLETE_MARK} {results[cell.label]['status']}"
     if steps.size:
       ax.plot(steps, mean, color=color, lw=1.4, label=label)
       ax.fill_between(steps, mean - std, mean + std, color=color, alpha=0.2, lw=0)
     else:
       ax.plot([], [], color=color, label=label + " (no evaluations)")
     p = paper_results.paper_value(task, cell.algo)
-    if p is not None and cell.algo not in paper_drawn:
+    if show_paper and p is not None and cell.algo not in paper_drawn:
       paper_drawn.add(cell.algo)
-      ax.errorbar([paper_results.paper_budget(task)], [p[0]], yerr=[p[1]], color=color, marker="x",
+      # nudged apart so that the algorithms' points do not hide each other
+      ax.errorbar([paper_x * (1 + 0.006 * len(paper_drawn))], [p[0]], yerr=[p[1]], color=color, marker="x",
                   ms=7, capsize=3, lw=1, zorder=5)
-    del r
   handles, labels = ax.get_legend_handles_labels()
   if paper_drawn:
     handles.append(Line2D([], [], color="0.4", marker="x", ls="none"))
     labels.append(f"{paper_results.LABEL}, Table 3 at its budget")
   ax.legend(handles, labels, fontsize=8, loc="best")
-  counts = sorted({len(c.seeds) for c in cells})
+  counts = sorted({len(c.seeds) for c in cells if c.seeds}) or [0]
   n_text = f"{counts[0]}" if len(counts) == 1 else f"{counts[0]}–{counts[-1]}"
   name = paper_results.paper_task_name(task)
   ax.set_title(f"{task}{f' (paper: {name})' if name else ''}: mean ± 1 std over {n_text} seed(s)")
+  ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: _steps_text(int(x)) if x >= 0 else ""))
   ax.set_xlabel("env steps (per seed)")
   ax.set_ylabel("eval return")
   ax.grid(alpha=0.3)
@@ -720,8 +757,9 @@ def report(run_dir: str | os.PathLike, out_dir: str | os.PathLike | None = None,
            ignore_fields: Iterable[str] = IGNORED_CONFIG_FIELDS) -> dict[str, Any]:
   """Writes the report of every run under ``run_dir`` into ``out_dir`` (default run_dir/report).
 
-  Returns {"out_dir", "results_md", "results_csv", "cells_csv", "scores_csv", "plots" {task: path},
-  "cells" [per-cell result dicts], "incomplete" ["task / label", ...], "summary" (text)}.
+  Returns (JSON-serialisable; paths as strings) {"out_dir", "results_md", "results_csv", "cells_csv",
+  "scores_csv", "plots" {task: path}, "cells" [per-cell result dicts, see cell_results],
+  "incomplete" ["task / label (why)", ...], "summary" (text: what was written)}.
   Raises FileNotFoundError if no run is found.
   """
   if last_epochs < 1:
@@ -752,7 +790,8 @@ def report(run_dir: str | os.PathLike, out_dir: str | os.PathLike | None = None,
   lines += [f"  {paths['results_md']}", f"  {paths['results_csv']}", f"  {paths['cells_csv']}",
             f"  {paths['scores_csv']}"]
   lines += [f"  {p}" for p in plot_paths.values()]
-  return {"out_dir": out, **paths, "plots": plot_paths, "cells": results, "incomplete": incomplete,
+  return {"out_dir": str(out), **{k: str(v) for k, v in paths.items()},
+          "plots": {t: str(p) for t, p in plot_paths.items()}, "cells": results, "incomplete": incomplete,
           "summary": "\n".join(lines)}
 
 
