@@ -156,10 +156,18 @@ def seed_mesh(num_seeds: int, devices=None, log=print):
   return jax.sharding.Mesh(np.array(devices[:n]), ("seeds",))
 
 
-def shard_seeds(states, mesh):
-  """Places every leaf's leading (seed) axis across the mesh; nothing else is split."""
-  spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seeds"))
-  return jax.device_put(states, spec)
+def seed_sharding(mesh) -> jax.sharding.NamedSharding:
+  """Every leaf's leading (member) axis split across the mesh; nothing else is split."""
+  return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seeds"))
+
+
+def to_host(tree):
+  """Fetches a seed-sharded result; across hosts (jax.distributed) every process gets all of it."""
+  if jax.process_count() > 1:
+    from jax.experimental import multihost_utils
+
+    return multihost_utils.process_allgather(tree, tiled=True)
+  return jax.device_get(tree)
 
 
 def _run_record(config: TrainConfig, grid) -> dict:
@@ -228,19 +236,21 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
 
   t_start = time.perf_counter()
   mesh = seed_mesh(n, devices, log)
-  init = jax.jit(jax.vmap(trainer.init))
+  # States are created already sharded: on several hosts each process holds only its own seeds.
+  init = jax.jit(jax.vmap(trainer.init), out_shardings=seed_sharding(mesh))
   inputs = member_inputs(config, members)
   first_epoch, rows = 0, []
   done_epochs = checkpoint.latest_epoch(out) if resume and _config_matches(out, record) else None
   if done_epochs:
     like = jax.eval_shape(init, *inputs)
     states, first_epoch = checkpoint.restore_states(out, like, done_epochs)
+    states = jax.device_put(states, seed_sharding(mesh))
     rows = _read_rows(out / "metrics.csv", first_epoch)
     log(f"resuming {out} from epoch {first_epoch}")
   else:
     states = init(*inputs)
-    atomic_write_text(out / "config.json", json.dumps(record, indent=2) + "\n")
-  states = shard_seeds(states, mesh)
+    if jax.process_index() == 0:
+      atomic_write_text(out / "config.json", json.dumps(record, indent=2) + "\n")
 
   chunk_epochs = config.chunk_epochs
   chunk = make_chunk_fn(trainer, chunk_epochs)
@@ -255,9 +265,10 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
   steps_run, chunks_run, epoch = 0, 0, first_epoch
   while epoch < config.num_epochs and (max_chunks is None or chunks_run < max_chunks):
     states, metrics = compiled(states, jnp.int32(epoch))
-    metrics = jax.device_get(metrics)
+    metrics = to_host(metrics)
     rows.extend(metrics_rows(metrics, members, epoch))
-    atomic_write_text(out / "metrics.csv", rows_to_csv(rows))
+    if jax.process_index() == 0:
+      atomic_write_text(out / "metrics.csv", rows_to_csv(rows))
     chunks_run += 1
     steps_run += chunk_epochs * config.steps_per_epoch
     epoch += chunk_epochs
@@ -294,5 +305,6 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
       "device_kind": jax.devices()[0].device_kind,
       "out": str(out),
   }
-  atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+  if jax.process_index() == 0:
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
   return {"summary": summary, "states": states, "rows": rows, "trainer": trainer, "skipped": False}

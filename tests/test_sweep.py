@@ -1,0 +1,137 @@
+"""Checkpoint/resume, sweeps that survive a kill, and seed sharding over simulated devices."""
+
+import csv
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from mqes_jax.config import TrainConfig
+from mqes_jax.runner import train_run
+from mqes_jax.sweep import load_sweep
+
+CFG = TrainConfig(task="point_mass", algo="sac", steps=900, warmup_steps=200, hidden_sizes=(16, 16),
+                  batch_size=32, epochs_per_chunk=3, seeds=4)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+  out = tmp_path_factory.mktemp("full")
+  train_run(CFG, out, progress=False)
+  return out
+
+
+def test_resume_equals_uninterrupted_bit_exact(uninterrupted, tmp_path):
+  first = train_run(CFG, tmp_path, progress=False, max_chunks=1, checkpoint_every_s=0)
+  assert first["summary"] is None and not (tmp_path / "summary.json").exists()
+  second = train_run(CFG, tmp_path, progress=False)
+  assert not second["skipped"]
+  assert (tmp_path / "metrics.csv").read_text() == (uninterrupted / "metrics.csv").read_text()
+  third = train_run(CFG, tmp_path, progress=False)
+  assert third["skipped"]  # finished: nothing recomputed
+
+
+def test_sharded_over_four_devices_equals_one_device(uninterrupted, tmp_path):
+  assert jax.device_count() == 4, "tests/conftest.py simulates 4 host devices"
+  one = train_run(CFG, tmp_path, progress=False, devices=jax.devices()[:1])
+  assert one["summary"]["devices"] == 1
+  # Per-device batches of 1 seed vs one batch of 4 change matmul shapes, hence float rounding:
+  # equal to float precision, not bitwise.
+  read = lambda p: list(csv.DictReader(open(p / "metrics.csv")))
+  a, b = read(tmp_path), read(uninterrupted)
+  assert [(r["seed"], r["epoch"]) for r in a] == [(r["seed"], r["epoch"]) for r in b]
+  for k in ("eval_return", "critic_loss", "actor_loss", "train_return"):
+    x = np.array([float(r[k]) if r[k] else np.nan for r in a])
+    y = np.array([float(r[k]) if r[k] else np.nan for r in b])
+    np.testing.assert_allclose(x, y, rtol=1e-3, atol=1e-3, equal_nan=True, err_msg=k)
+  import json
+
+  assert json.loads((uninterrupted / "summary.json").read_text())["devices"] == 4
+
+
+def test_grid_of_traced_settings_runs_as_members(tmp_path):
+  cfg = dataclasses.replace(CFG, algo="mqes_g", seeds=2, steps=300, num_quantiles=5)
+  grid = [{"exploration_ratio": 0.0}, {"exploration_ratio": 0.8}]
+  result = train_run(cfg, tmp_path, progress=False, grid=grid)
+  rows = result["rows"]
+  assert {(r["seed"], r["exploration_ratio"]) for r in rows} == {(s, g) for s in (0, 1) for g in (0.0, 0.8)}
+  shift = {g: [r["shift_sigma_norm"] for r in rows if r["exploration_ratio"] == g and r["epoch"] > 2] for g in (0.0, 0.8)}
+  assert max(shift[0.0]) == 0.0 and min(shift[0.8]) > 0.0
+
+
+def test_bad_sweep_files_are_refused_before_compiling(tmp_path):
+  f = tmp_path / "bad.toml"
+  f.write_text('tasks = ["point_mass"]\nalgos = ["sac"]\n[grid]\nhidden_sizes = [[8], [16]]\n')
+  with pytest.raises(ValueError, match="not a traced hyperparameter"):
+    load_sweep(f)
+  f.write_text('tasks = ["nope"]\nalgos = ["sac"]\n')
+  with pytest.raises(ValueError, match="valid tasks"):
+    load_sweep(f)
+  f.write_text('tasks = ["point_mass"]\nalgos = ["sac"]\n[config]\nstepz = 3\n')
+  with pytest.raises(ValueError, match="unknown setting.*'stepz'"):
+    load_sweep(f)
+
+
+SWEEP = """
+name = "killme"
+tasks = ["point_mass"]
+algos = ["sac", "dsac"]
+seeds = 2
+[config]
+steps = 1500
+warmup_steps = 200
+hidden_sizes = [16, 16]
+batch_size = 32
+epochs_per_chunk = 1
+"""
+
+
+def _sweep_cmd(path, out):
+  return [sys.executable, "-m", "mqes_jax.cli", "sweep", str(path), "--out", str(out), "--no-progress",
+          "--checkpoint-every", "0"]
+
+
+def _env():
+  env = dict(os.environ)
+  env.pop("XLA_FLAGS", None)  # one device is enough here
+  cache = jax.config.jax_compilation_cache_dir
+  if cache:
+    env["JAX_COMPILATION_CACHE_DIR"] = cache
+  return env
+
+
+def test_sweep_killed_midway_then_rerun_completes_every_cell_once(tmp_path):
+  path = tmp_path / "killme.toml"
+  path.write_text(textwrap.dedent(SWEEP))
+  out = tmp_path / "out"
+  proc = subprocess.Popen(_sweep_cmd(path, out), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+  second_cell = out / "point_mass" / "dsac" / "checkpoints"
+  deadline = time.time() + 300
+  while time.time() < deadline and proc.poll() is None:
+    if second_cell.exists() and any(p.name.isdigit() for p in second_cell.iterdir()):
+      break
+    time.sleep(0.2)
+  assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+  proc.send_signal(signal.SIGKILL)  # no chance to clean up
+  proc.wait()
+  assert (out / "point_mass" / "sac" / "summary.json").exists()
+  assert not (out / "point_mass" / "dsac" / "summary.json").exists()
+
+  done = subprocess.run(_sweep_cmd(path, out), env=_env(), capture_output=True, text=True, timeout=600)
+  assert done.returncode == 0, done.stderr[-2000:]
+  assert "point_mass/sac: already finished; skipping" in done.stderr.replace(str(out) + "/", "")
+  assert "resuming" in done.stderr
+  for algo in ("sac", "dsac"):
+    with open(out / "point_mass" / algo / "metrics.csv") as f:
+      keys = [(r["seed"], r["epoch"]) for r in csv.DictReader(f)]
+    assert sorted(keys) == sorted({(str(s), str(e)) for s in (0, 1) for e in range(1, 16)})  # each exactly once
+  assert (out / "report" / "results.md").exists() and (out / "report" / "point_mass.png").exists()
+  assert not list(out.rglob("*.tmp*"))  # no half-written file left behind
