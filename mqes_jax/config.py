@@ -40,9 +40,11 @@ class LearningHyperparams:
 class TrainConfig:
   """One training run (all its seeds)."""
 
-  task: str = "inverted_pendulum"
+  # task, algo and steps default to the default job (`mqes-jax train`, a few minutes on a CPU);
+  # everything else defaults to the paper's protocol (Table 1, protocol.md).
+  task: str = "hopper"
   """Task name (`mqes-jax tasks` lists them)."""
-  algo: str = "dsac"
+  algo: str = "mqes_g"
   """Algorithm: sac, dsac, oac, doac, mqes_g, mqes_q."""
   steps: int = 20_000
   """Environment steps per seed (a multiple of steps_per_epoch)."""

@@ -96,7 +96,7 @@ _STANDARD = {
     "humanoid": "Humanoid (MJX): 17-dim action; terminates when the torso falls.",
     "humanoidstandup": "HumanoidStandup (MJX): 17-dim action, rewarded for raising the torso.",
     "pusher": "Pusher (MJX): 7-dim arm pushing an object to a goal.",
-    "inverted_pendulum": "InvertedPendulum (MJX): 1-dim action; small task for tests and the default job.",
+    "inverted_pendulum": "InvertedPendulum (MJX): 1-dim action; small task.",
     "inverted_double_pendulum": "InvertedDoublePendulum (MJX): 1-dim action; small task.",
     "reacher": "Reacher (MJX): 2-dim arm reaching a target; small task.",
 }
@@ -111,3 +111,11 @@ def _point_mass():
 
 
 register_task("point_mass", _point_mass, "Pure-JAX 2-D reaching (no physics engine); compiles in seconds, for tests.")
+
+
+# -- Task variants (issue 4): sparse rewards (Sec. 5.3) and Stochastic Ant (Sec. 5.4.1). ----------
+# Their modules import Brax only when a task is built, so registering them here stays cheap.
+from mqes_jax.envs import sparse as _sparse, stochastic_ant as _stochastic_ant  # noqa: E402
+
+_sparse.register_all(register_task)
+_stochastic_ant.register_all(register_task)
