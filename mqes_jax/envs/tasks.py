@@ -7,7 +7,9 @@ task is accepted (train, sweeps, calibration).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 import warnings
 from typing import Callable, NamedTuple
 
@@ -47,10 +49,19 @@ def check_task_name(name: str) -> None:
     raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(task_names())}")
 
 
-def brax_env(brax_name: str, **kwargs):
-  # Imported lazily: brax's import is slow and prints warnings that are not ours.
-  with warnings.catch_warnings():
+@contextlib.contextmanager
+def quiet_brax_import():
+  """Brax's first import prints (to stdout) and warns about optional backends we do not use;
+  stdout must stay clean for the CLI's JSON summary line."""
+  with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
     warnings.simplefilter("ignore")
+    import brax.envs  # noqa: F401
+
+    yield
+
+
+def brax_env(brax_name: str, **kwargs):
+  with quiet_brax_import():  # imported lazily: brax's import is slow
     from brax import envs as brax_envs
 
     return brax_envs.get_environment(brax_name, backend="mjx", **kwargs)
@@ -70,7 +81,8 @@ class Task(NamedTuple):
 
 def make_task(name: str, episode_length: int = DEFAULT_EPISODE_LENGTH) -> Task:
   check_task_name(name)
-  env = _TASKS[name].build()
+  with quiet_brax_import():
+    env = _TASKS[name].build()
   reset, step = make_episode_fns(env, episode_length)
   # Shapes by abstract evaluation: Brax's eager ``env.observation_size`` runs a real reset
   # (tens of seconds on CPU for MJX); ``eval_shape`` traces without compiling.
