@@ -32,7 +32,7 @@ HELP = "calibrate a sparse task's threshold: the 99.9% quantile of its per-step 
 QUANTILE = 0.999
 HIDDEN_SIZES = (256, 256)  # the package's default actor (TrainConfig.hidden_sizes)
 DEFAULT_EPISODES = 1000
-DEFAULT_POLICIES = 10
+DEFAULT_POLICIES = 100
 # Humanoid's MJX step is several times slower on a CPU; its default sample is smaller.
 TASK_DEFAULT_EPISODES = {"humanoid": 200, "humanoidstandup": 200}
 

@@ -168,15 +168,21 @@ def make_sparse(base: str, threshold_value: float | None = None):
   return SparseReward(brax_env(base), base, thr)
 
 
+_SHORT = {
+    "ant": "torso x velocity", "hopper": "torso x velocity", "halfcheetah": "torso x velocity",
+    "walker2d": "torso x velocity", "humanoid": "centre-of-mass x velocity",
+    "humanoidstandup": "torso z velocity",
+}
+
+
 def register_all(register_task) -> None:
   entries = load_thresholds()
   for base in SPARSE_BASES:
-    _, what = QUANTITIES[base]
     thr = entries.get(base, {}).get("threshold")
-    shown = f"{thr:.4g}" if thr is not None else "(not calibrated)"
+    shown = f"{thr:.3g} (calibrated" if thr is not None else "? (not calibrated yet"
     register_task(
         f"sparse_{base}",
         lambda b=base: make_sparse(b),
-        f"Sparse {base}: reward 1 on a step where the {what} >= {shown} "
-        f"(our 99.9% quantile under untrained behaviour; paper {PAPER_THRESHOLDS[base]}), else 0.",
+        f"Sparse {base}: reward 1 on a step with {_SHORT[base]} >= {shown}; paper {PAPER_THRESHOLDS[base]}), "
+        "else 0.",
     )

@@ -1,0 +1,262 @@
+"""Task variants (issue 4): sparse rewards, their calibration, and Stochastic Ant.
+
+Few compiled programs, each built once per module: a sparse-Ant episode step with a traced
+threshold, sparse Hopper's registered step, the Stochastic-Ant start and step, and one small
+calibration sampler.
+"""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mqes_jax.envs import make_task, task_descriptions, task_names
+from mqes_jax.envs import calibration, sparse, stochastic_ant
+from mqes_jax.envs.time_limit import make_episode_fns
+
+SPARSE = [f"sparse_{b}" for b in sparse.SPARSE_BASES]
+VARIANTS = SPARSE + ["stochastic_ant"]
+OBS_SIZES = {"ant": 27, "hopper": 11, "halfcheetah": 17, "walker2d": 17, "humanoid": 244, "humanoidstandup": 244}
+
+
+def _describe(tree):
+  return jax.tree.structure(tree), [(x.shape, x.dtype, x.weak_type) for x in jax.tree.leaves(tree)]
+
+
+def _random_actions(key, n, size):
+  return jax.random.uniform(key, (n, size), minval=-1.0, maxval=1.0)
+
+
+# -- registration ------------------------------------------------------------------------------
+
+
+def test_variants_registered_with_descriptions_and_shipped_thresholds():
+  names = task_names()
+  descriptions = task_descriptions()
+  recorded = sparse.load_thresholds()
+  for name in VARIANTS:
+    assert name in names and descriptions[name]
+  for base in sparse.SPARSE_BASES:
+    entry = recorded[base]
+    assert entry["quantile"] == 0.999 and entry["num_samples"] == entry["episodes"] * entry["episode_length"]
+    assert entry["command"].startswith(f"mqes-jax calibrate-sparse --task {base} ")
+    assert entry["paper_threshold"] == sparse.PAPER_THRESHOLDS[base]
+    assert f"{entry['threshold']:.3g}" in descriptions[f"sparse_{base}"]
+
+
+@pytest.mark.parametrize("name", VARIANTS)
+def test_variant_builds_with_fixed_avals(name):
+  # Abstract evaluation only (no compile): sizes, and step outputs with the avals of reset's.
+  task = make_task(name)
+  base = name.split("_", 1)[1]
+  assert task.obs_size == OBS_SIZES[base]
+  state = jax.eval_shape(task.reset, jax.random.key(0))
+  nxt, transition, _ = jax.eval_shape(task.step, state, jnp.zeros(task.action_size), jax.random.key(1))
+  assert _describe(state) == _describe(nxt)
+  assert transition.reward.shape == () and transition.reward.dtype == jnp.float32
+
+
+def test_sparse_names_and_errors():
+  assert sparse.base_name("sparse_ant") == sparse.base_name("ant") == "ant"
+  with pytest.raises(ValueError, match="no sparse version"):
+    sparse.base_name("pusher")
+
+
+# -- sparse reward -------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def sparse_ant_probe():
+  """A sparse-Ant episode step whose threshold is an argument (one program for all thresholds)."""
+  base_env = make_task("sparse_ant").env.env  # the Brax Ant inside the registered wrapper
+  reset, _ = make_episode_fns(sparse.SparseReward(base_env, "ant", 0.0), 10)
+
+  @jax.jit
+  def step(state, action, key, threshold):
+    _, episode_step = make_episode_fns(sparse.SparseReward(base_env, "ant", threshold), 10)
+    return episode_step(state, action, key)
+
+  return jax.jit(reset), step, base_env.dt
+
+
+def test_sparse_reward_is_the_indicator_of_forward_velocity(sparse_ant_probe):
+  reset, step, dt = sparse_ant_probe
+  shipped = sparse.threshold("ant")
+  key = jax.random.key(3)
+  actions = _random_actions(jax.random.key(4), 30, 8)
+  state = reset(key)
+  rewards, checked, returns = [], 0, []
+  for t in range(30):
+    k = jax.random.fold_in(key, t)
+    nxt, transition, info = step(state, actions[t], k, 0.0)
+    _, transition_shipped, _ = step(state, actions[t], k, shipped)
+    reward = float(transition.reward)
+    assert reward in (0.0, 1.0) and float(transition_shipped.reward) in (0.0, 1.0)
+    if float(info.done):
+      returns.append(float(info.episode_return))
+    else:  # nxt.env_state is the state the action reached (not a reset one)
+      x0 = float(state.env_state.pipeline_state.x.pos[0, 0])
+      x1 = float(nxt.env_state.pipeline_state.x.pos[0, 0])
+      velocity = (x1 - x0) / dt
+      np.testing.assert_allclose(float(nxt.env_state.metrics["sparse_progress"]), velocity, rtol=1e-4, atol=1e-4)
+      if abs(velocity) > 1e-3:
+        assert reward == float(velocity >= 0.0)
+      if abs(velocity - shipped) > 1e-3:
+        assert float(transition_shipped.reward) == float(velocity >= shipped)
+      checked += 1
+    rewards.append(reward)
+    state = nxt
+  assert checked >= 20
+  assert 0 < sum(rewards) < 30  # both outcomes seen at threshold 0
+  assert len(returns) >= 3 and all(0.0 <= r <= 10.0 for r in returns)  # at most the episode length
+
+
+@pytest.fixture(scope="module")
+def sparse_hopper():
+  task = make_task("sparse_hopper", episode_length=10)
+  return task, jax.jit(task.reset), jax.jit(task.step)
+
+
+def test_registered_sparse_hopper_steps_under_jit(sparse_hopper):
+  task, reset, step = sparse_hopper
+  thr = sparse.threshold("hopper")
+  assert task.env.threshold == thr
+  dt = task.env.dt
+  key = jax.random.key(5)
+  actions = _random_actions(jax.random.key(6), 25, task.action_size)
+  state = reset(key)
+  for t in range(25):
+    nxt, transition, info = step(state, actions[t], jax.random.fold_in(key, t))
+    assert float(transition.reward) in (0.0, 1.0)
+    # Dense reward components stay out: the dense reward is recorded, the reward is not it.
+    if not float(info.done):
+      velocity = (float(nxt.env_state.pipeline_state.x.pos[0, 0])
+                  - float(state.env_state.pipeline_state.x.pos[0, 0])) / dt
+      np.testing.assert_allclose(float(nxt.env_state.metrics["sparse_progress"]), velocity, rtol=1e-4, atol=1e-4)
+      assert float(transition.reward) == float(nxt.env_state.metrics["sparse_progress"] >= thr)
+      assert float(nxt.env_state.metrics["dense_reward"]) != float(transition.reward)
+    else:
+      assert 0.0 <= float(info.episode_return) <= 10.0
+    state = nxt
+
+
+# -- calibration ---------------------------------------------------------------------------------
+
+
+def test_calibration_is_reproducible_and_the_empirical_quantile():
+  a = calibration.calibrate("sparse_ant", episodes=6, seed=7, policies=3, episode_length=20, return_samples=True)
+  b = calibration.calibrate("ant", episodes=6, seed=7, policies=3, episode_length=20, return_samples=True)
+  c = calibration.calibrate("ant", episodes=6, seed=8, policies=3, episode_length=20, return_samples=True)
+  assert a["num_samples"] == 6 * 20 == a["samples"].size
+  np.testing.assert_array_equal(a["samples"], b["samples"])
+  assert a["threshold"] == b["threshold"]
+  assert not np.array_equal(a["samples"], c["samples"])
+  for r in (a, c):
+    np.testing.assert_allclose(r["threshold"], np.quantile(r["samples"].astype(np.float64), 0.999), rtol=1e-5)
+  assert a["seed"] == 7 and a["task"] == "sparse_ant" and a["quantile"] == 0.999
+  json.dumps({k: v for k, v in a.items() if k != "samples"})  # the record is one JSON line
+
+
+def test_calibrate_cli_rejects_unknown_task(capsys):
+  import argparse
+
+  parser = argparse.ArgumentParser()
+  calibration.add_arguments(parser)
+  ns = parser.parse_args(["--task", "pusher"])
+  assert calibration.run(ns) == 2
+  assert "no sparse version" in capsys.readouterr().err
+
+
+# -- stochastic Ant ------------------------------------------------------------------------------
+
+REGIONS = (-10.0, 3.0, 20.0)  # torso x where the std is about base, base + scale / 2, base + scale
+DRAWS = 200  # per region; x 27 observation components = 5,400 noise samples per region
+
+
+@pytest.fixture(scope="module")
+def stochastic():
+  task = make_task("stochastic_ant", episode_length=100)
+  wrapped = task.env
+  base = wrapped.env
+
+  @jax.jit
+  @jax.vmap
+  def start(key, x):
+    """The wrapped and base resets for ``key``, and the wrapped state moved to torso x = ``x``."""
+    w, b = wrapped.reset(key), base.reset(key)
+    q = w.pipeline_state.q.at[0].set(x)
+    moved = w.replace(pipeline_state=base.pipeline_init(q, w.pipeline_state.qd))
+    return w, b, moved
+
+  @jax.jit
+  @jax.vmap
+  def step_both(env_state, action, key):
+    """The registered episode step, and the base Ant's step from the same true state."""
+    state = task.reset(key).replace(env_state=env_state)
+    nxt, transition, info = task.step(state, action, key)
+    return nxt, transition, info, base.step(env_state, action)
+
+  return task, start, step_both
+
+
+def _batch(n):
+  keys = jax.random.split(jax.random.key(11), n)
+  xs = jnp.repeat(jnp.asarray(REGIONS, jnp.float32), n // len(REGIONS))
+  return keys, xs
+
+
+def test_stochastic_ant_reset_matches_base_physics(stochastic):
+  task, start, _ = stochastic
+  keys, xs = _batch(len(REGIONS) * DRAWS)
+  w, b, _ = start(keys, xs)
+  for a, c in zip(jax.tree.leaves(w.pipeline_state), jax.tree.leaves(b.pipeline_state)):
+    np.testing.assert_array_equal(a, c)
+  noise = np.asarray(w.obs - b.obs)
+  std = stochastic_ant.noise_std(b.pipeline_state)  # near x = 0 at reset
+  assert np.all(np.abs(noise) > 0)
+  np.testing.assert_allclose(noise.std(), float(np.mean(std)), rtol=0.05)
+
+
+def test_stochastic_ant_noise_is_zero_mean_with_the_documented_state_dependent_std(stochastic):
+  task, start, step_both = stochastic
+  n = len(REGIONS) * DRAWS
+  keys, xs = _batch(n)
+  _, _, moved = start(keys, xs)
+  actions = _random_actions(jax.random.key(12), n, 8)
+  nxt, transition, info, base_next = step_both(moved, actions, jax.random.split(jax.random.key(13), n))
+  assert not np.any(info.done)
+  noise = np.asarray(transition.next_obs - base_next.obs).reshape(len(REGIONS), DRAWS, -1)
+  expected = np.asarray(stochastic_ant.noise_std(base_next.pipeline_state)).reshape(len(REGIONS), DRAWS)
+  np.testing.assert_allclose(np.asarray(nxt.env_state.metrics["obs_noise_std"]).reshape(expected.shape), expected,
+                             rtol=1e-6)
+  d = stochastic_ant.DEFAULTS
+  documented = [d["base_std"] + d["scale"] / (1 + np.exp(-d["slope"] * (x - d["x0"]))) for x in REGIONS]
+  np.testing.assert_allclose(expected.mean(axis=1), documented, rtol=0.02)  # the torso moved little in one step
+  for r in range(len(REGIONS)):
+    z = noise[r] / expected[r][:, None]  # standardised: N(0, 1) if the std is as documented
+    m = z.size
+    assert abs(z.mean()) < 4 / np.sqrt(m), (REGIONS[r], z.mean())  # zero mean, 4 standard errors
+    assert abs(z.std() - 1) < 0.05, (REGIONS[r], z.std())  # std within 5% (about 5 standard errors)
+  raw = noise.reshape(len(REGIONS), -1).std(axis=1)
+  assert raw[0] < 0.06 and 0.16 < raw[1] < 0.19 and raw[2] > 0.28  # it depends on the state as documented
+
+
+def test_stochastic_ant_reward_and_physics_are_the_base_ants(stochastic):
+  task, start, step_both = stochastic
+  n = len(REGIONS) * DRAWS
+  keys, xs = _batch(n)
+  state, _, _ = start(keys, xs)
+  for t in range(3):  # a short rollout from the reset states, random actions
+    actions = _random_actions(jax.random.fold_in(jax.random.key(14), t), n, 8)
+    nxt, transition, info, base_next = step_both(state, actions, jax.random.split(jax.random.key(15 + t), n))
+    np.testing.assert_array_equal(transition.reward, base_next.reward)
+    np.testing.assert_array_equal(transition.terminated, base_next.done)
+    live = ~np.asarray(info.done, bool)
+    for a, c in zip(jax.tree.leaves(nxt.env_state.pipeline_state), jax.tree.leaves(base_next.pipeline_state)):
+      np.testing.assert_array_equal(np.asarray(a)[live], np.asarray(c)[live])
+    assert not np.allclose(transition.next_obs, base_next.obs)  # only the observation differs
+    # the noise key advances every step, as a pure function of the state
+    assert not np.array_equal(nxt.env_state.info["obs_noise_key"][live], state.info["obs_noise_key"][live])
+    state = nxt.env_state
