@@ -670,6 +670,38 @@ def bench_actions(opts: Options) -> dict:
                                 f"in scan = {inner} actions in one program"}
 
 
+def _critic_loss_ms(opts: Options, algo: str, cfg) -> float:
+  """The critic loss alone, value and gradient w.r.t. the critic outputs, at batch 256 (ms): shows what the
+  quantile Huber loss (dsac and the mqes_* variants) costs beside the scalar TD loss (sac)."""
+  import jax
+  import jax.numpy as jnp
+
+  from mqes_jax import losses
+  from mqes_jax.algorithms import get_algorithm
+
+  quantile = get_algorithm(algo).critic == "quantile"
+  n = cfg.num_quantiles if quantile else 1
+  fn = losses.quantile_critic_loss if quantile else losses.scalar_critic_loss
+  kv, kt = jax.random.split(jax.random.key(0))
+  values = jax.random.normal(kv, (cfg.batch_size, 2, n))
+  target = jax.random.normal(kt, (cfg.batch_size, n))
+  inner = 50
+
+  def objective(values, target):
+    return jnp.mean(jax.vmap(fn, in_axes=(0, 0, None))(values, target, 1.0))
+
+  def many(values, target):
+    def body(v, _):
+      loss, g = jax.value_and_grad(objective)(v, target)
+      return v - 1e-6 * g, loss
+    return jax.lax.scan(body, values, None, inner)
+
+  compiled = jax.jit(many).lower(values, target).compile()
+  st = _stats(_time_calls(lambda: jax.block_until_ready(compiled(values, target)), opts.min_time / 6,
+                          opts.micro_reps, opts.max_reps, what=f"critic loss {algo}"))
+  return st["median_s"] / inner * 1e3
+
+
 def bench_update(opts: Options, matmul: dict | None) -> dict:
   """The package's update alone (sac, dsac): time, XLA FLOPs, fraction of the matmul throughput."""
   import jax
@@ -729,14 +761,15 @@ def bench_update(opts: Options, matmul: dict | None) -> dict:
                  "xla_bytes_accessed": bytes_accessed, "gflops_per_s": gflops,
                  "fraction_of_matmul_256": gflops / ref if gflops and ref else None,
                  "fraction_of_matmul_mlp_shapes": gflops / ref_mlp if gflops and ref_mlp else None,
-                 "reps": st["reps"], "load_average": _loadavg()})
+                 "critic_loss_grad_ms": _critic_loss_ms(opts, algo, cfg),
+                 "reps": st["reps"], "cpu": st.get("cpu"), "load_average": _loadavg()})
     _log(f"update {algo}: {ms:.2f} ms, {flops / 1e6 if flops else float('nan'):.0f} MFLOP, "
          f"{gflops or float('nan'):.1f} GFLOP/s (compile {compile_s:.1f}s); sample+update in scan {scan_ms:.2f} ms")
     del box, state, compiled, lowered, scan_c
     gc.collect()
   return {"rows": rows, "what": "the package's update (make_trainer's own function), one seed, batch 256, "
                                 f"jitted with the state donated, {inner} chained calls per timing; FLOPs from "
-                                "XLA's cost analysis of that compiled program; also sample + update {inner} times "
+                                f"XLA's cost analysis of that compiled program; also sample + update {inner} times "
                                 "in one jitted scan (as in the loop)"}
 
 
@@ -1181,9 +1214,10 @@ def render_markdown(results: dict) -> str:
                        [[k, _fmt(v["gflops_per_s"]), f"{v['median_s']:.5f}", v["what"]] for k, v in mm.items() if isinstance(v, dict) and "gflops_per_s" in v]))
   up = results.get("update", {}).get("rows")
   if up:
-    comp.append(_table(["update", "ms", "sample+update in scan ms", "XLA MFLOP", "GFLOP/s", "of 256^3 matmul",
-                        "of MLP-shape matmul", "compile s"],
+    comp.append(_table(["update", "ms", "sample+update in scan ms", "critic loss value+grad alone ms", "XLA MFLOP",
+                        "GFLOP/s", "of 256^3 matmul", "of MLP-shape matmul", "compile s"],
                        [[r["algo"], _fmt(r["ms"], 2), _fmt(r.get("sample_and_update_in_scan_ms"), 2),
+                         _fmt(r.get("critic_loss_grad_ms"), 3),
                          _fmt((r["xla_flops"] or 0) / 1e6), _fmt(r["gflops_per_s"]),
                          _fmt(r["fraction_of_matmul_256"], 2), _fmt(r["fraction_of_matmul_mlp_shapes"], 2),
                          _fmt(r["compile_s"])] for r in up]))

@@ -33,8 +33,8 @@ QUANTILE = 0.999
 HIDDEN_SIZES = (256, 256)  # the package's default actor (TrainConfig.hidden_sizes)
 DEFAULT_EPISODES = 1000
 DEFAULT_POLICIES = 100
-# Humanoid's MJX step is several times slower on a CPU; its default sample is smaller.
-TASK_DEFAULT_EPISODES = {"humanoid": 200, "humanoidstandup": 200}
+# The Humanoids' MJX steps are slower on a CPU (HumanoidStandup, lying in contact, most): smaller default samples.
+TASK_DEFAULT_EPISODES = {"humanoid": 500, "humanoidstandup": 500}
 
 
 def _progress_as_reward(env, base: str):
