@@ -802,123 +802,177 @@ def bench_eval(opts: Options) -> dict:
                                 "it after every 100-step epoch"}
 
 
-def bench_train_one(opts: Options, algo: str, seeds: int) -> dict:
-  import jax
+class TrainCase:
+  """One (algo, seeds) program: compiled, its warm-up epochs run, its first learning chunk run; then
+  ``call()`` runs and times one more learning chunk."""
+
+  def __init__(self, opts: Options, algo: str, seeds: int):
+    import jax
+    import jax.numpy as jnp
+
+    from mqes_jax import replay_buffer
+    from mqes_jax.runner import make_chunk_fn, seed_keys
+    from mqes_jax.train import make_trainer
+
+    self.algo, self.seeds = algo, seeds
+    cfg = _config(opts, algo, seeds)
+    self.ce = ce = opts.chunk_epochs
+    self.steps_per_chunk = 100 * ce
+    t0 = _now()
+    trainer = make_trainer(cfg)
+    states = jax.jit(jax.vmap(trainer.init))(seed_keys(cfg))
+    jax.block_until_ready(states)
+    setup_s = _now() - t0
+    chunk = make_chunk_fn(trainer, ce)
+    t = _now()
+    lowered = chunk.lower(states, jnp.int32(0))
+    lower_s = _now() - t
+    t = _now()
+    self.compiled = lowered.compile()
+    compile_s = _now() - t
+    del lowered
+    self.epoch = 0
+    self.states = states
+    # warm-up epochs: the untrained plain policy, no gradient steps (collect only)
+    first_call_s = self.call()[1]
+    collect = []
+    while self.epoch + ce <= opts.warmup_epochs:
+      collect.append(self.call()[1])
+    self.epoch = max(self.epoch, opts.warmup_epochs)
+    grad0 = self.grad_steps()
+    self.call()  # first learning chunk, untimed
+    coll = statistics.median(collect) if collect else None
+    self.record = {
+        "algo": algo, "seeds": seeds, "steps_per_chunk": self.steps_per_chunk, "capacity": cfg.capacity,
+        "buffer_mib_total": seeds * cfg.capacity * replay_buffer.bytes_per_item(trainer.transition_spec) / 2**20,
+        "setup_s": setup_s, "lower_s": lower_s, "compile_s": compile_s, "first_call_s": first_call_s,
+        "collect_chunk_s": coll,
+        "collect_ms_per_step": coll / self.steps_per_chunk * 1e3 if coll else None,
+        "collect_env_steps_per_s": seeds * self.steps_per_chunk / coll if coll else None,
+        "grad_steps_before_learning": grad0,
+    }
+
+  def grad_steps(self) -> int:
+    import jax.numpy as jnp
+
+    return int(jnp.sum(self.states.grad_steps))
+
+  def call(self):
+    """Runs one chunk; returns (metrics, seconds)."""
+    import jax
+    import jax.numpy as jnp
+
+    t = _now()
+    self.states, m = self.compiled(self.states, jnp.int32(self.epoch))
+    jax.block_until_ready((self.states, m))
+    dt = _now() - t
+    self.epoch += self.ce
+    return m, dt
+
+  def close(self):
+    del self.states, self.compiled
+
+
+def _train_rows(opts: Options, cases: dict, rounds: list) -> list[dict]:
+  """Per-algo rows from interleaved rounds: the rounds without contention if there are enough of them."""
   import jax.numpy as jnp
 
-  from mqes_jax import replay_buffer
-  from mqes_jax.runner import make_chunk_fn, seed_keys
-  from mqes_jax.train import make_trainer
-
-  cfg = _config(opts, algo, seeds)
-  ce = opts.chunk_epochs
-  steps_per_chunk = 100 * ce
-  t0 = _now()
-  trainer = make_trainer(cfg)
-  states = jax.jit(jax.vmap(trainer.init))(seed_keys(cfg))
-  jax.block_until_ready(states)
-  setup_s = _now() - t0
-  chunk = make_chunk_fn(trainer, ce)
-  t = _now()
-  lowered = chunk.lower(states, jnp.int32(0))
-  lower_s = _now() - t
-  t = _now()
-  compiled = lowered.compile()
-  compile_s = _now() - t
-  del lowered
-  epoch = 0
-  box = {"s": states}
-  del states
-
-  def call():
-    nonlocal epoch
-    box["s"], m = compiled(box["s"], jnp.int32(epoch))
-    jax.block_until_ready((box["s"], m))
-    epoch += ce
-    return m
-
-  # warm-up epochs: the untrained plain policy, no gradient steps (collect only)
-  t = _now()
-  call()
-  first_call_s = _now() - t
-  collect = []
-  while epoch + ce <= opts.warmup_epochs:
-    t = _now()
-    call()
-    collect.append(_now() - t)
-  epoch = max(epoch, opts.warmup_epochs)
-  grad0 = int(jnp.sum(box["s"].grad_steps))
-  env0 = int(jnp.sum(box["s"].env_steps))
-  call()  # first learning chunk, untimed
-  grad1 = int(jnp.sum(box["s"].grad_steps))
-  def window():
-    times, last = [], None
-    g0 = int(jnp.sum(box["s"].grad_steps))
-    meter = CpuMeter()
-    while len(times) < opts.repeats or (sum(times) < opts.min_time and len(times) < opts.max_reps):
-      t = _now()
-      last = call()
-      times.append(_now() - t)
-    cpu = meter.read()
-    g1 = int(jnp.sum(box["s"].grad_steps))
-    return (times, last, g1 - g0), cpu
-
-  (times, last, timed_grad), cpu, attempts = _retry_contended(window, f"train {algo} x {seeds}")
-  grad2 = int(jnp.sum(box["s"].grad_steps))
-  env2 = int(jnp.sum(box["s"].env_steps))
-  expected = len(times) * steps_per_chunk * seeds
-  finite = bool(jnp.all(jnp.isfinite(last["critic_loss"])))
-  st = _stats(times)
-  learn = st["median_s"]
-  coll = statistics.median(collect) if collect else None
-  row = {
-      "algo": algo, "seeds": seeds, "steps_per_chunk": steps_per_chunk, "capacity": cfg.capacity,
-      "buffer_mib_total": seeds * cfg.capacity * replay_buffer.bytes_per_item(trainer.transition_spec) / 2**20,
-      "setup_s": setup_s, "lower_s": lower_s, "compile_s": compile_s, "first_call_s": first_call_s,
-      "collect_chunk_s": coll, "chunk_s": learn, "chunk_min_s": st["min_s"], "chunk_max_s": st["max_s"],
-      "reps": st["reps"],
-      "env_steps_per_s": seeds * steps_per_chunk / learn,
-      "grad_steps_per_s": timed_grad / sum(times) if times else None,
-      "env_steps_per_s_per_seed": steps_per_chunk / learn,
-      "ms_per_step": learn / steps_per_chunk * 1e3,
-      "collect_ms_per_step": coll / steps_per_chunk * 1e3 if coll else None,
-      "collect_env_steps_per_s": seeds * steps_per_chunk / coll if coll else None,
-      "learn_minus_collect_ms_per_step": (learn - coll) / steps_per_chunk * 1e3 if coll else None,
-      "grad_steps_check": {"timed_grad_steps": timed_grad, "expected": expected, "ok": timed_grad == expected,
-                           "grad_steps_before_learning": grad0, "env_steps": env2 - env0},
-      "critic_loss_finite": finite,
-      **cpu,
-      **({"contended_attempts": attempts} if len(attempts) > 1 else {}),
-  }
-  del box, compiled, trainer
-  gc.collect()
-  jax.clear_caches()
-  return row
+  calm = [r for r in rounds if not _contended(r["cpu"])]
+  use = calm if len(calm) >= opts.repeats else rounds
+  rows = []
+  for algo, case in cases.items():
+    times = [r["times"][algo] for r in use]
+    grads = sum(r["grads"][algo] for r in use)
+    expected = len(use) * case.steps_per_chunk * case.seeds
+    learn = statistics.median(times)
+    coll = case.record["collect_chunk_s"]
+    last = rounds[-1]["metrics"][algo]
+    rows.append({
+        **case.record,
+        "chunk_s": learn, "chunk_min_s": min(times), "chunk_max_s": max(times), "reps": len(times),
+        "env_steps_per_s": case.seeds * case.steps_per_chunk / learn,
+        "grad_steps_per_s": grads / sum(times),
+        "env_steps_per_s_per_seed": case.steps_per_chunk / learn,
+        "ms_per_step": learn / case.steps_per_chunk * 1e3,
+        "learn_minus_collect_ms_per_step": (learn - coll) / case.steps_per_chunk * 1e3 if coll else None,
+        "grad_steps_check": {"timed_grad_steps": grads, "expected": expected, "ok": grads == expected},
+        "critic_loss_finite": bool(jnp.all(jnp.isfinite(last))),
+        "own_cpu_cores": statistics.median([r["cpu"]["own_cpu_cores"] for r in use]),
+        "other_processes_cpu_cores": statistics.median([r["cpu"]["other_processes_cpu_cores"] or 0.0 for r in use]),
+        "load_average": use[-1]["cpu"]["load_average"],
+        "rounds_used": len(use), "rounds_total": len(rounds), "contended_rounds": len(rounds) - len(calm),
+        "contended": len(calm) < opts.repeats,
+    })
+  return rows
 
 
 def bench_train(opts: Options, save: Callable[[], None], results: dict) -> dict:
   section = results.setdefault("train", {"rows": [], "what": (
       "runner.make_chunk_fn (the package's jitted, donated chunk of vmapped Trainer.run_epoch) under the paper "
       f"protocol; {opts.chunk_epochs} epoch(s) of 100 env steps per chunk; compile = chunk.lower().compile(); "
-      "first call untimed; collect = warm-up epochs (plain policy, no updates); steady = median over timed "
-      "learning chunks after one untimed learning chunk; eval_every beyond the timed window (no evaluation "
+      "first call untimed; collect = warm-up epochs (plain policy, no updates); then one untimed learning chunk "
+      "per algorithm, then timed rounds, each running one learning chunk of every algorithm in turn (interleaved, "
+      "so slow changes in the machine's load hit all algorithms alike and the ratios stay fair); a round during "
+      "which other processes kept more than the contention threshold of CPU cores busy is dropped if enough calm "
+      "rounds remain; steady = median over the rounds used; eval_every beyond the timed window (no evaluation "
       f"inside it); replay capacity {opts.capacity:,} per seed (set for the benchmark)")})
   for seeds in opts.seeds:
+    cases = {}
     for algo in opts.algos:
-      _log(f"train {algo} x {seeds} seed(s): compiling")
+      _log(f"train {algo} x {seeds} seed(s): compiling and warming up")
       try:
-        row = bench_train_one(opts, algo, seeds)
+        cases[algo] = TrainCase(opts, algo, seeds)
+        r = cases[algo].record
+        _log(f"train {algo} x {seeds}: compile {r['compile_s']:.1f}s, collect only "
+             f"{_fmt(r['collect_ms_per_step'], 2)} ms/step")
       except Exception as e:  # noqa: BLE001
         row = {"algo": algo, "seeds": seeds, "error": f"{type(e).__name__}: {e}",
                "traceback": traceback.format_exc(limit=8)}
         _log(f"train {algo} x {seeds}: FAILED {row['error']}")
-      else:
-        _log(f"train {algo} x {seeds}: compile {row['compile_s']:.1f}s, {row['env_steps_per_s']:,.1f} env steps/s "
-             f"({row['ms_per_step']:.2f} ms/step; collect only {_fmt(row['collect_ms_per_step'], 2)} ms/step), "
-             f"grad steps ok: {row['grad_steps_check']['ok']}; cores busy: ours {row['own_cpu_cores']}, "
-             f"others {row['other_processes_cpu_cores']}")
+        section["rows"].append(row)
+    if not cases:
+      continue
+    rounds, extra = [], 0
+    while True:
+      meter = CpuMeter()
+      rnd = {"times": {}, "grads": {}, "metrics": {}}
+      for algo, case in cases.items():
+        g0 = case.grad_steps()
+        m, dt = case.call()
+        rnd["times"][algo], rnd["grads"][algo] = dt, case.grad_steps() - g0
+        rnd["metrics"][algo] = m["critic_loss"]
+      rnd["cpu"] = meter.read()
+      rounds.append(rnd)
+      calm = [r for r in rounds if not _contended(r["cpu"])]
+      enough_time = min(sum(r["times"][a] for r in calm) for a in cases) >= opts.min_time if calm else False
+      if len(calm) >= opts.repeats and (enough_time or len(calm) >= opts.max_reps):
+        break
+      if _contended(rnd["cpu"]):
+        extra += 1
+        if extra > CONTENTION["retries"] and len(rounds) >= opts.repeats:
+          _log(f"train x {seeds}: still contended after {extra - 1} extra rounds; keeping all rounds")
+          break
+        _log(f"train x {seeds}: other processes used {rnd['cpu']['other_processes_cpu_cores']} cores in round "
+             f"{len(rounds)}; waiting {CONTENTION['wait_s']:.0f}s")
+        time.sleep(CONTENTION["wait_s"])
+      elif len(rounds) >= opts.max_reps + CONTENTION["retries"]:
+        break
+    for row in _train_rows(opts, cases, rounds):
       section["rows"].append(row)
-      save()
+      _log(f"train {row['algo']} x {seeds}: {row['env_steps_per_s']:,.1f} env steps/s ({row['ms_per_step']:.2f} "
+           f"ms/step) over {row['rounds_used']} of {row['rounds_total']} rounds; grad steps ok: "
+           f"{row['grad_steps_check']['ok']}; cores busy: ours {row['own_cpu_cores']}, others "
+           f"{row['other_processes_cpu_cores']}")
+    section.setdefault("rounds", []).append(
+        {"seeds": seeds, "rounds": [{"times": r["times"], "cpu": r["cpu"]} for r in rounds]})
+    for case in cases.values():
+      case.close()
+    del cases
+    gc.collect()
+    import jax
+
+    jax.clear_caches()
+    save()
   return section
 
 
@@ -1163,7 +1217,7 @@ def render_markdown(results: dict) -> str:
                    _fmt(r.get("vs_brax"), 2), _fmt(r.get("time_vs_dsac"), 2),
                    "ok" if r["grad_steps_check"]["ok"] else "MISMATCH",
                    f"{_fmt(r.get('own_cpu_cores'), 2)} / {_fmt(r.get('other_processes_cpu_cores'), 2)}",
-                   _fmt(r["load_average"][0], 2)])
+                   _fmt(r["load_average"][0], 2) + (" (contended)" if r.get("contended") else "")])
     if brax.get("env_steps_per_s"):
       rows.append(["**brax sac**", 1, _fmt(brax.get("compile_s_estimate")) + " (est.)", "-",
                    _fmt(brax["env_steps_per_s"]), _fmt(brax["grad_steps_per_s"]), _fmt(brax["env_steps_per_s"]),
