@@ -891,14 +891,15 @@ def _train_rows(opts: Options, cases: dict, rounds: list) -> list[dict]:
         **case.record,
         "chunk_s": learn, "chunk_min_s": min(times), "chunk_max_s": max(times), "reps": len(times),
         "env_steps_per_s": case.seeds * case.steps_per_chunk / learn,
-        "grad_steps_per_s": grads / sum(times),
+        "grad_steps_per_s": grads / len(times) / learn,  # per chunk over the median chunk time, as env steps
         "env_steps_per_s_per_seed": case.steps_per_chunk / learn,
         "ms_per_step": learn / case.steps_per_chunk * 1e3,
         "learn_minus_collect_ms_per_step": (learn - coll) / case.steps_per_chunk * 1e3 if coll else None,
         "grad_steps_check": {"timed_grad_steps": grads, "expected": expected, "ok": grads == expected},
         "critic_loss_finite": bool(jnp.all(jnp.isfinite(last))),
-        "own_cpu_cores": statistics.median([r["cpu"]["own_cpu_cores"] for r in use]),
-        "other_processes_cpu_cores": statistics.median([r["cpu"]["other_processes_cpu_cores"] or 0.0 for r in use]),
+        "own_cpu_cores": round(statistics.median([r["cpu"]["own_cpu_cores"] for r in use]), 2),
+        "other_processes_cpu_cores": round(statistics.median([r["cpu"]["other_processes_cpu_cores"] or 0.0
+                                                              for r in use]), 2),
         "load_average": use[-1]["cpu"]["load_average"],
         "rounds_used": len(use), "rounds_total": len(rounds), "contended_rounds": len(rounds) - len(calm),
         "contended": len(calm) < opts.repeats,

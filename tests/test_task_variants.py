@@ -172,7 +172,8 @@ def test_calibrate_cli_rejects_unknown_task(capsys):
 # -- stochastic Ant ------------------------------------------------------------------------------
 
 REGIONS = (-10.0, 3.0, 20.0)  # torso x where the std is about base, base + scale / 2, base + scale
-DRAWS = 200  # per region; x 27 observation components = 5,400 noise samples per region
+PER_REGION = 16  # environments per region: 48 in all (small batches: see calibration.MAX_BATCH)
+STEPS = 8  # noise draws per environment: 128 per region, x 27 observation components = 3,456
 
 
 @pytest.fixture(scope="module")
@@ -198,65 +199,61 @@ def stochastic():
     nxt, transition, info = task.step(state, action, key)
     return nxt, transition, info, base.step(env_state, action)
 
-  return task, start, step_both
-
-
-def _batch(n):
+  n = len(REGIONS) * PER_REGION
   keys = jax.random.split(jax.random.key(11), n)
-  xs = jnp.repeat(jnp.asarray(REGIONS, jnp.float32), n // len(REGIONS))
-  return keys, xs
+  xs = jnp.repeat(jnp.asarray(REGIONS, jnp.float32), PER_REGION)
+  w, b, state = start(keys, xs)
+  steps = []
+  for t in range(STEPS):
+    actions = _random_actions(jax.random.fold_in(jax.random.key(12), t), n, 8)
+    out = step_both(state, actions, jax.random.split(jax.random.fold_in(jax.random.key(13), t), n))
+    steps.append((state, *out))
+    state = out[0].env_state
+  return w, b, steps
 
 
-def test_stochastic_ant_reset_matches_base_physics(stochastic):
-  task, start, _ = stochastic
-  keys, xs = _batch(len(REGIONS) * DRAWS)
-  w, b, _ = start(keys, xs)
+def test_stochastic_ant_reset_has_the_base_physics_and_noisy_obs(stochastic):
+  w, b, _ = stochastic
   for a, c in zip(jax.tree.leaves(w.pipeline_state), jax.tree.leaves(b.pipeline_state)):
     np.testing.assert_array_equal(a, c)
   noise = np.asarray(w.obs - b.obs)
-  std = stochastic_ant.noise_std(b.pipeline_state)  # near x = 0 at reset
-  assert np.all(np.abs(noise) > 0)
-  np.testing.assert_allclose(noise.std(), float(np.mean(std)), rtol=0.05)
+  assert np.all(noise != 0)
+  np.testing.assert_allclose(np.asarray(w.metrics["obs_noise_std"]), jax.vmap(stochastic_ant.noise_std)(b.pipeline_state),
+                             rtol=1e-6)
+  np.testing.assert_allclose(noise.std(), float(np.mean(w.metrics["obs_noise_std"])), rtol=0.1)
 
 
 def test_stochastic_ant_noise_is_zero_mean_with_the_documented_state_dependent_std(stochastic):
-  task, start, step_both = stochastic
-  n = len(REGIONS) * DRAWS
-  keys, xs = _batch(n)
-  _, _, moved = start(keys, xs)
-  actions = _random_actions(jax.random.key(12), n, 8)
-  nxt, transition, info, base_next = step_both(moved, actions, jax.random.split(jax.random.key(13), n))
-  assert not np.any(info.done)
-  noise = np.asarray(transition.next_obs - base_next.obs).reshape(len(REGIONS), DRAWS, -1)
-  expected = np.asarray(stochastic_ant.noise_std(base_next.pipeline_state)).reshape(len(REGIONS), DRAWS)
-  np.testing.assert_allclose(np.asarray(nxt.env_state.metrics["obs_noise_std"]).reshape(expected.shape), expected,
-                             rtol=1e-6)
+  _, _, steps = stochastic
+  noise, std, region_of = [], [], np.repeat(np.arange(len(REGIONS)), PER_REGION)
+  for _, nxt, transition, info, base_next in steps:
+    assert not np.any(info.done)
+    noise.append(np.asarray(transition.next_obs - base_next.obs))
+    expected = np.asarray(jax.vmap(stochastic_ant.noise_std)(base_next.pipeline_state))
+    np.testing.assert_allclose(np.asarray(nxt.env_state.metrics["obs_noise_std"]), expected, rtol=1e-6)
+    std.append(expected)
+  noise, std = np.stack(noise, 1), np.stack(std, 1)  # [env, step, obs], [env, step]
   d = stochastic_ant.DEFAULTS
   documented = [d["base_std"] + d["scale"] / (1 + np.exp(-d["slope"] * (x - d["x0"]))) for x in REGIONS]
-  np.testing.assert_allclose(expected.mean(axis=1), documented, rtol=0.02)  # the torso moved little in one step
-  for r in range(len(REGIONS)):
-    z = noise[r] / expected[r][:, None]  # standardised: N(0, 1) if the std is as documented
+  for r, x in enumerate(REGIONS):
+    in_region = region_of == r
+    # the torso stays near where it was put over these few steps, so the std is about the documented one
+    np.testing.assert_allclose(std[in_region].mean(), documented[r], rtol=0.05)
+    z = noise[in_region] / std[in_region][..., None]  # standardised: N(0, 1) if the std is as documented
     m = z.size
-    assert abs(z.mean()) < 4 / np.sqrt(m), (REGIONS[r], z.mean())  # zero mean, 4 standard errors
-    assert abs(z.std() - 1) < 0.05, (REGIONS[r], z.std())  # std within 5% (about 5 standard errors)
-  raw = noise.reshape(len(REGIONS), -1).std(axis=1)
-  assert raw[0] < 0.06 and 0.16 < raw[1] < 0.19 and raw[2] > 0.28  # it depends on the state as documented
+    assert abs(z.mean()) < 4 / np.sqrt(m), (x, z.mean())  # zero mean, within 4 standard errors
+    assert abs(z.std() - 1) < 0.05, (x, z.std())  # std within 5% (about 4 standard errors)
+  raw = [noise[region_of == r].std() for r in range(len(REGIONS))]
+  assert raw[0] < 0.06 and 0.15 < raw[1] < 0.20 and raw[2] > 0.28, raw  # varies with the state as documented
 
 
 def test_stochastic_ant_reward_and_physics_are_the_base_ants(stochastic):
-  task, start, step_both = stochastic
-  n = len(REGIONS) * DRAWS
-  keys, xs = _batch(n)
-  state, _, _ = start(keys, xs)
-  for t in range(3):  # a short rollout from the reset states, random actions
-    actions = _random_actions(jax.random.fold_in(jax.random.key(14), t), n, 8)
-    nxt, transition, info, base_next = step_both(state, actions, jax.random.split(jax.random.key(15 + t), n))
+  _, _, steps = stochastic
+  for state, nxt, transition, info, base_next in steps:
     np.testing.assert_array_equal(transition.reward, base_next.reward)
     np.testing.assert_array_equal(transition.terminated, base_next.done)
-    live = ~np.asarray(info.done, bool)
     for a, c in zip(jax.tree.leaves(nxt.env_state.pipeline_state), jax.tree.leaves(base_next.pipeline_state)):
-      np.testing.assert_array_equal(np.asarray(a)[live], np.asarray(c)[live])
+      np.testing.assert_array_equal(a, c)
     assert not np.allclose(transition.next_obs, base_next.obs)  # only the observation differs
-    # the noise key advances every step, as a pure function of the state
-    assert not np.array_equal(nxt.env_state.info["obs_noise_key"][live], state.info["obs_noise_key"][live])
-    state = nxt.env_state
+    # the noise key advances every step (a pure function of the state it came from)
+    assert not np.any(np.all(nxt.env_state.info["obs_noise_key"] == state.info["obs_noise_key"], axis=-1))

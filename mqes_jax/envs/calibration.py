@@ -10,6 +10,13 @@ Sampling: ``policies`` independent fresh initialisations (so the quantile is ove
 behaviour in general, not one particular initialisation), each running ``episodes / policies``
 parallel 100-step episode slots; ``num_samples = episodes * 100`` per-step quantities. Everything,
 the quantile included, is one jitted, vmapped program, a pure function of the seed's key.
+
+The environments are stepped in vmapped chunks of at most ``MAX_BATCH`` (``lax.map`` over the
+chunks): with jaxlib 0.10.2 on a CPU, one vmapped batch of ~1000 MJX environments intermittently
+deadlocked XLA's thread pool inside the batched LAPACK Cholesky kernel (jax::ParallelBatchMap);
+batches of <= 100 never did in our trials. Chunking keeps every random draw as it is; the numbers
+still move slightly with the chunk size (float reassociation in batched kernels, amplified by the
+chaotic contact dynamics), so the recorded thresholds were made with this chunking.
 """
 
 from __future__ import annotations
@@ -35,6 +42,20 @@ DEFAULT_EPISODES = 1000
 DEFAULT_POLICIES = 100
 # The Humanoids' MJX steps are slower on a CPU (HumanoidStandup, lying in contact, most): smaller default samples.
 TASK_DEFAULT_EPISODES = {"humanoid": 500, "humanoidstandup": 500}
+
+
+# Environments stepped together (vmapped) at most; the rest of the sample runs as a sequence of
+# such chunks. jaxlib 0.10.2's batched CPU LAPACK kernels (the Cholesky factorisations of MJX's
+# solver and mass matrix) split large batches over XLA's intra-op thread pool and wait on them,
+# which can deadlock that pool when several such calls run at once (seen here: all threads parked
+# in jax::ParallelBatchMap, 0% CPU, forever). Small batches keep to the serial path; see the
+# module docstring.
+MAX_BATCH = 50
+
+
+def _policies_per_chunk(policies: int, per_policy: int) -> int:
+  """The largest divisor of ``policies`` whose chunk holds at most MAX_BATCH environments (>= 1)."""
+  return max([g for g in range(1, policies + 1) if policies % g == 0 and g * per_policy <= MAX_BATCH] or [1])
 
 
 def _progress_as_reward(env, base: str):
@@ -85,9 +106,14 @@ def make_sampler(task: str, episodes: int, policies: int = DEFAULT_POLICIES, epi
     _, q = jax.lax.scan(body, states, jax.random.split(k_roll, episode_length))
     return q  # [episode_length, per_policy]
 
+  group = _policies_per_chunk(policies, per_policy)
+
   @jax.jit
   def sample(key):
-    samples = jax.vmap(one_policy)(jax.random.split(key, policies)).reshape(-1)
+    keys = jax.random.split(key, policies).reshape(policies // group, group)
+    # Chunks of at most MAX_BATCH environments, one after another (see MAX_BATCH).
+    q = jax.lax.map(jax.vmap(one_policy), keys)  # [chunks, group, episode_length, per_policy]
+    samples = q.reshape(-1)
     return samples, jnp.quantile(samples, quantile)
 
   return sample
