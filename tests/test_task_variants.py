@@ -218,32 +218,39 @@ def test_stochastic_ant_reset_has_the_base_physics_and_noisy_obs(stochastic):
     np.testing.assert_array_equal(a, c)
   noise = np.asarray(w.obs - b.obs)
   assert np.all(noise != 0)
-  np.testing.assert_allclose(np.asarray(w.metrics["obs_noise_std"]), jax.vmap(stochastic_ant.noise_std)(b.pipeline_state),
-                             rtol=1e-6)
+  documented = jax.vmap(stochastic_ant.noise_std)(b.pipeline_state)
+  np.testing.assert_allclose(np.asarray(w.metrics["obs_noise_std"]), documented, rtol=1e-6)
   np.testing.assert_allclose(noise.std(), float(np.mean(w.metrics["obs_noise_std"])), rtol=0.1)
 
 
 def test_stochastic_ant_noise_is_zero_mean_with_the_documented_state_dependent_std(stochastic):
   _, _, steps = stochastic
-  noise, std, region_of = [], [], np.repeat(np.arange(len(REGIONS)), PER_REGION)
+  region_of = np.repeat(np.arange(len(REGIONS)), PER_REGION)
+  noise, std, valid = [], [], []
+  alive = np.ones(len(region_of), bool)  # not yet ended (an ended Ant restarts near x = 0)
   for _, nxt, transition, info, base_next in steps:
-    assert not np.any(info.done)
-    noise.append(np.asarray(transition.next_obs - base_next.obs))
+    done = np.asarray(info.done, bool)
+    noise.append(np.asarray(transition.next_obs - base_next.obs))  # true next obs either way
     expected = np.asarray(jax.vmap(stochastic_ant.noise_std)(base_next.pipeline_state))
-    np.testing.assert_allclose(np.asarray(nxt.env_state.metrics["obs_noise_std"]), expected, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(nxt.env_state.metrics["obs_noise_std"])[~done], expected[~done], rtol=1e-6)
     std.append(expected)
-  noise, std = np.stack(noise, 1), np.stack(std, 1)  # [env, step, obs], [env, step]
+    valid.append(alive.copy())
+    alive &= ~done
+  noise, std, valid = np.stack(noise, 1), np.stack(std, 1), np.stack(valid, 1)  # [env, step, ...]
+  assert valid.mean() > 0.8
   d = stochastic_ant.DEFAULTS
   documented = [d["base_std"] + d["scale"] / (1 + np.exp(-d["slope"] * (x - d["x0"]))) for x in REGIONS]
+  raw = []
   for r, x in enumerate(REGIONS):
-    in_region = region_of == r
+    sel = valid & (region_of == r)[:, None]
     # the torso stays near where it was put over these few steps, so the std is about the documented one
-    np.testing.assert_allclose(std[in_region].mean(), documented[r], rtol=0.05)
-    z = noise[in_region] / std[in_region][..., None]  # standardised: N(0, 1) if the std is as documented
+    np.testing.assert_allclose(std[sel].mean(), documented[r], rtol=0.05)
+    z = noise[sel] / std[sel][:, None]  # standardised: N(0, 1) if the std is as documented
     m = z.size
+    assert m > 2500
     assert abs(z.mean()) < 4 / np.sqrt(m), (x, z.mean())  # zero mean, within 4 standard errors
     assert abs(z.std() - 1) < 0.05, (x, z.std())  # std within 5% (about 4 standard errors)
-  raw = [noise[region_of == r].std() for r in range(len(REGIONS))]
+    raw.append(noise[sel].std())
   assert raw[0] < 0.06 and 0.15 < raw[1] < 0.20 and raw[2] > 0.28, raw  # varies with the state as documented
 
 
@@ -252,8 +259,10 @@ def test_stochastic_ant_reward_and_physics_are_the_base_ants(stochastic):
   for state, nxt, transition, info, base_next in steps:
     np.testing.assert_array_equal(transition.reward, base_next.reward)
     np.testing.assert_array_equal(transition.terminated, base_next.done)
+    live = ~np.asarray(info.done, bool)  # where the episode ended, nxt is already a fresh reset
     for a, c in zip(jax.tree.leaves(nxt.env_state.pipeline_state), jax.tree.leaves(base_next.pipeline_state)):
-      np.testing.assert_array_equal(a, c)
+      np.testing.assert_array_equal(np.asarray(a)[live], np.asarray(c)[live])
     assert not np.allclose(transition.next_obs, base_next.obs)  # only the observation differs
     # the noise key advances every step (a pure function of the state it came from)
-    assert not np.any(np.all(nxt.env_state.info["obs_noise_key"] == state.info["obs_noise_key"], axis=-1))
+    keys_before, keys_after = np.asarray(state.info["obs_noise_key"]), np.asarray(nxt.env_state.info["obs_noise_key"])
+    assert not np.any(np.all(keys_after[live] == keys_before[live], axis=-1))
