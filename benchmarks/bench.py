@@ -104,10 +104,11 @@ class CpuMeter:
             "load_average": _loadavg()}
 
 
-# Contention handling: a timed window during which other processes kept more than CONTENTION_CORES
-# cores busy is measured again (after a pause) up to CONTENTION_RETRIES times; the least contended
-# attempt is kept and every attempt is recorded. Set from the command line (--contention-*).
-CONTENTION = {"cores": 0.3, "retries": 2, "wait_s": 20.0}
+# Contention handling (the machine may be shared): before each timed window the benchmark waits up to
+# wait_s for other processes to use at most `cores` CPU cores; a window during which they used more is
+# measured again up to `retries` times; the least contended attempt is kept and every attempt is
+# recorded. Set from the command line (--contention-*).
+CONTENTION = {"cores": 0.3, "retries": 2, "wait_s": 60.0}
 
 
 class Times(list):
@@ -121,19 +122,39 @@ def _contended(cpu: dict | None) -> bool:
   return others is not None and others > CONTENTION["cores"]
 
 
+def _wait_quiet(what: str, max_s: float | None = None) -> bool:
+  """Waits (up to ``max_s``, default CONTENTION['wait_s']) until other processes keep at most
+  CONTENTION['cores'] cores busy over a 1-second probe; returns whether the machine was quiet."""
+  max_s = CONTENTION["wait_s"] if max_s is None else max_s
+  t0, said = _now(), False
+  while True:
+    meter = CpuMeter()
+    time.sleep(1.0)
+    cpu = meter.read()
+    if not _contended(cpu):
+      return True
+    if _now() - t0 >= max_s:
+      _log(f"{what}: machine still busy (other processes {cpu['other_processes_cpu_cores']} cores) after "
+           f"{max_s:.0f}s; measuring anyway")
+      return False
+    if not said:
+      _log(f"{what}: other processes use {cpu['other_processes_cpu_cores']} cores; waiting up to {max_s:.0f}s")
+      said = True
+
+
 def _retry_contended(measure: Callable[[], tuple[Any, dict]], what: str):
-  """Runs ``measure() -> (result, cpu)``; again while contended (see CONTENTION); returns the least
-  contended (result, cpu, attempts) where attempts lists every attempt's cpu."""
+  """Runs ``measure() -> (result, cpu)`` once the machine is quiet (see _wait_quiet), again while
+  contended (see CONTENTION); returns the least contended (result, cpu, attempts) where attempts lists
+  every attempt's cpu."""
   tries = []
   for attempt in range(1 + CONTENTION["retries"]):
+    _wait_quiet(what)
     result, cpu = measure()
     tries.append((result, cpu))
     if not _contended(cpu):
       break
-    if attempt < CONTENTION["retries"]:
-      _log(f"{what}: other processes used {cpu['other_processes_cpu_cores']} cores while timing; "
-           f"waiting {CONTENTION['wait_s']:.0f}s and measuring again")
-      time.sleep(CONTENTION["wait_s"])
+    _log(f"{what}: other processes used {cpu['other_processes_cpu_cores']} cores while timing"
+         + ("; measuring again" if attempt < CONTENTION["retries"] else ""))
   best = min(tries, key=lambda rc: rc[1].get("other_processes_cpu_cores") or 0.0)
   return best[0], best[1], [c for _, c in tries]
 
@@ -338,7 +359,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--contention-retries", type=int, default=CONTENTION["retries"],
                       help="how many times a contended window is measured again (the least contended is kept)")
   parser.add_argument("--contention-wait", type=float, default=CONTENTION["wait_s"],
-                      help="seconds to wait before measuring a contended window again")
+                      help="before each timed window, wait up to this many seconds for other processes to go quiet")
   parser.add_argument("--out", default="benchmarks/results", help="output folder for the JSON and markdown")
 
 
@@ -935,6 +956,7 @@ def bench_train(opts: Options, save: Callable[[], None], results: dict) -> dict:
       continue
     rounds, extra = [], 0
     while True:
+      _wait_quiet(f"train x {seeds} round {len(rounds) + 1}")
       meter = CpuMeter()
       rnd = {"times": {}, "grads": {}, "metrics": {}}
       for algo, case in cases.items():
@@ -954,8 +976,7 @@ def bench_train(opts: Options, save: Callable[[], None], results: dict) -> dict:
           _log(f"train x {seeds}: still contended after {extra - 1} extra rounds; keeping all rounds")
           break
         _log(f"train x {seeds}: other processes used {rnd['cpu']['other_processes_cpu_cores']} cores in round "
-             f"{len(rounds)}; waiting {CONTENTION['wait_s']:.0f}s")
-        time.sleep(CONTENTION["wait_s"])
+             f"{len(rounds)}; one more round")
       elif len(rounds) >= opts.max_reps + CONTENTION["retries"]:
         break
     for row in _train_rows(opts, cases, rounds):
