@@ -21,7 +21,7 @@ from flax import struct
 from mqes_jax.algorithms import ALGORITHMS, get_algorithm
 from mqes_jax.behaviour import make_behaviour_policy
 from mqes_jax.exploration import ExplorationSettings
-from mqes_jax.networks import make_networks
+from mqes_jax.networks import make_networks, squashed_sample
 
 
 @struct.dataclass
@@ -87,11 +87,7 @@ def behaviour_action(params: ActingParams, obs: jax.Array, key: jax.Array) -> ja
 
 def policy_action(params: ActingParams, obs: jax.Array, key: jax.Array) -> jax.Array:
   """A plain sample tanh(mu + sigma xi) of the trained policy, with no exploration shift."""
-  def one(o, k):
-    mu, sigma = _nets(params).actor_apply(params.actor, o)
-    return jnp.tanh(mu + sigma * jax.random.normal(k, mu.shape))
-
-  return _batched(one, params, obs, key)
+  return _batched(lambda o, k: squashed_sample(*_nets(params).actor_apply(params.actor, o), k), params, obs, key)
 
 
 def deterministic_action(params: ActingParams, obs: jax.Array) -> jax.Array:

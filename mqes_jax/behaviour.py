@@ -15,7 +15,7 @@ import jax.numpy as jnp
 
 from mqes_jax.algorithms import Algorithm
 from mqes_jax.exploration import doac_shift, mqes_shift, oac_shift
-from mqes_jax.networks import Networks
+from mqes_jax.networks import Networks, squashed_sample
 
 
 def make_mean_shift(algo: Algorithm, nets: Networks, static_settings) -> Callable | None:
@@ -66,7 +66,6 @@ def make_behaviour_policy(algo: Algorithm, nets: Networks, static_settings) -> C
       diagnostics = {}
     else:
       mu, sigma, diagnostics = shift(actor_params, critic_params, obs, k_shift, settings)
-    action = jnp.tanh(mu + sigma * jax.random.normal(k_noise, mu.shape, mu.dtype))
-    return action, diagnostics
+    return squashed_sample(mu, sigma, k_noise), diagnostics
 
   return behaviour

@@ -96,6 +96,11 @@ def gaussian_log_prob(u: jax.Array, mu: jax.Array, sigma: jax.Array) -> jax.Arra
   return jnp.sum(-0.5 * z**2 - jnp.log(sigma) - 0.5 * jnp.log(2 * jnp.pi), axis=-1)
 
 
+def squashed_sample(mu, sigma, key):
+  """The behaviour action tanh(mu + sigma * xi), xi ~ N(0, I), at a (possibly shifted) mean."""
+  return jnp.tanh(mu + sigma * jax.random.normal(key, mu.shape, mu.dtype))
+
+
 def sample_tanh_gaussian(key, mu, sigma):
   """Reparameterised sample: returns (action, log_prob) with the tanh change of variables."""
   u = mu + sigma * jax.random.normal(key, mu.shape, mu.dtype)

@@ -24,7 +24,7 @@ from mqes_jax.algorithms import get_algorithm
 from mqes_jax.behaviour import make_behaviour_policy
 from mqes_jax.config import TrainConfig
 from mqes_jax.envs import EpisodeState, Task, Transition, make_task
-from mqes_jax.networks import Networks, make_networks, sample_tanh_gaussian
+from mqes_jax.networks import Networks, make_networks, sample_tanh_gaussian, squashed_sample
 
 
 @struct.dataclass
@@ -173,10 +173,6 @@ def make_trainer(config: TrainConfig, task: Task | None = None) -> Trainer:
     return state, metrics
 
   # -- one environment step (+ one gradient step when learning) -------------------------------------
-  def plain_policy(state, obs, key):
-    mu, sigma = nets.actor_apply(state.actor_params, obs)
-    return jnp.tanh(mu + sigma * jax.random.normal(key, mu.shape))
-
   def env_step(state: SeedState, learn):
     """One environment step, then one gradient step if ``learn`` (an unbatched bool: a real branch)."""
     key, k_act, k_env, k_update = jax.random.split(state.key, 4)
@@ -187,7 +183,7 @@ def make_trainer(config: TrainConfig, task: Task | None = None) -> Trainer:
 
     def warm_up(_):  # the untrained policy, unshifted; diagnostics are NaN
       diagnostics = jax.eval_shape(explore, None)[1]
-      return plain_policy(state, obs, k_act), _nan_like(diagnostics)
+      return squashed_sample(*nets.actor_apply(state.actor_params, obs), k_act), _nan_like(diagnostics)
 
     action, diagnostics = jax.lax.cond(learn, explore, warm_up, None)
     env, transition, info = task.step(state.env, action, k_env)
