@@ -99,7 +99,8 @@ class CpuMeter:
     (w0, b0, o0), (w1, b1, o1) = self.start, self._snap()
     wall = max(w1 - w0, 1e-9)
     own = (o1 - o0) / wall
-    others = None if b0 is None or b1 is None else max(0.0, (b1 - b0) / wall - own)
+    # /proc/stat counts in clock ticks (10 ms): windows shorter than 0.25 s give no usable figure
+    others = None if b0 is None or b1 is None or wall < 0.25 else max(0.0, (b1 - b0) / wall - own)
     return {"own_cpu_cores": round(own, 2), "other_processes_cpu_cores": None if others is None else round(others, 2),
             "load_average": _loadavg()}
 
