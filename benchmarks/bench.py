@@ -361,6 +361,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="how many times a contended window is measured again (the least contended is kept)")
   parser.add_argument("--contention-wait", type=float, default=CONTENTION["wait_s"],
                       help="before each timed window, wait up to this many seconds for other processes to go quiet")
+  parser.add_argument("--tag", default="", help="text appended to the output file names")
   parser.add_argument("--out", default="benchmarks/results", help="output folder for the JSON and markdown")
 
 
@@ -779,6 +780,7 @@ def bench_update(opts: Options, matmul: dict | None) -> dict:
     ref = (matmul or {}).get("chain_256", {}).get("gflops_per_s")
     ref_mlp = (matmul or {}).get("mlp_shapes", {}).get("gflops_per_s")
     rows.append({"algo": algo, "compile_s": compile_s, "ms": ms, "sample_and_update_in_scan_ms": scan_ms,
+                 "sample_and_update_in_scan_cpu": st_scan.get("cpu"),
                  "xla_flops": flops,
                  "xla_bytes_accessed": bytes_accessed, "gflops_per_s": gflops,
                  "fraction_of_matmul_256": gflops / ref if gflops and ref else None,
@@ -1368,7 +1370,8 @@ def run(ns) -> int:
   name = machine_name(info)
   out_dir = Path(opts.out)
   out_dir.mkdir(parents=True, exist_ok=True)
-  stem = f"bench-{name}-{date.strftime('%Y%m%d-%H%M')}" + ("-quick" if opts.quick else "")
+  stem = (f"bench-{name}-{date.strftime('%Y%m%d-%H%M')}" + ("-quick" if opts.quick else "")
+          + (f"-{_slug(ns.tag)}" if ns.tag else ""))
   results: dict[str, Any] = {
       "machine_name": name, "date": date.isoformat(timespec="seconds"),
       "command": "mqes-jax bench " + " ".join(sys.argv[2:] if len(sys.argv) > 1 and sys.argv[1] == "bench"
