@@ -13,9 +13,13 @@ Method (also written into every output):
   ``Trainer`` under the paper protocol (one environment per seed, one gradient step per
   environment step, batch 256, 256x256 networks, 100-step episodes and epochs). A chunk is
   ``--chunk-epochs`` epochs. The first ``warm-up`` epochs (no updates) are timed separately as
-  "collect only"; then one untimed learning chunk, then the timed learning chunks; the seeds'
-  ``grad_steps`` counters confirm that every timed step made one gradient step. ``eval_every`` is
-  set beyond the timed window, so no evaluation falls in it; evaluation is timed on its own.
+  "collect only"; then one untimed learning chunk, then timed rounds that run one learning chunk of
+  every algorithm in turn (interleaved, so load changes hit all alike); the seeds' ``grad_steps``
+  counters confirm that every timed step made one gradient step. ``eval_every`` is set beyond the
+  timed window, so no evaluation falls in it; evaluation is timed on its own.
+- Contention (a shared machine): every timed window records the CPU cores used by this process and
+  by all others; the benchmark waits for quiet before timing and measures contended windows again
+  (see ``CONTENTION``).
 - Brax's anchor: ``brax.training.agents.sac.train`` on the same environment object, same
   settings, timed by its own per-epoch ``training/sps`` (measured around its pmapped training
   epoch with ``block_until_ready``, evaluation excluded), which reaches us through

@@ -44,4 +44,4 @@ class PointMass(Env):
     pos = jnp.clip(state.pipeline_state["pos"] + self.step_size * jnp.clip(action, -1.0, 1.0), -1.0, 1.0)
     distance = jnp.linalg.norm(goal - pos)
     return state.replace(pipeline_state={"pos": pos, "goal": goal}, obs=self._obs(pos, goal), reward=-distance,
-                         done=jnp.zeros((), jnp.float32), metrics={"distance": distance})
+                         done=jnp.zeros((), jnp.float32), metrics={**state.metrics, "distance": distance})
