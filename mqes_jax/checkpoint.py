@@ -49,10 +49,6 @@ def data_to_keys(flat: dict[str, Any], like):
   return jax.tree_util.tree_unflatten(treedef, out)
 
 
-def _abstract(tree):
-  return jax.tree.map(ocp.utils.to_shape_dtype_struct, tree)
-
-
 def acting_params(states) -> dict[str, Any]:
   return {"actor": states.actor_params, "critic": states.critic_params}
 
