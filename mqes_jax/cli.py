@@ -23,6 +23,19 @@ PLUGIN_COMMANDS = {
 }
 
 
+def _escape_percent(text: str) -> str:
+  """argparse %-formats help strings; docstrings say "99.9%" literally."""
+  return text.replace("%", "%%")
+
+
+def _put_checkout_on_path() -> None:
+  """``benchmarks/`` is not installed with the package: in an editable install (a checkout),
+  make it importable wherever the console script is called from."""
+  root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+  if os.path.isfile(os.path.join(root, "benchmarks", "bench.py")) and root not in sys.path:
+    sys.path.append(root)
+
+
 def _parse_value(kind, text: str):
   origin = typing.get_origin(kind)
   args = typing.get_args(kind)
@@ -57,7 +70,7 @@ def _add_dataclass_flags(parser, cls, group_name: str | None = None):
     group.add_argument(
         f"--{f.name.replace('_', '-')}", dest=f.name, default=argparse.SUPPRESS, metavar=f.name.upper(),
         type=lambda text, kind=kind: _parse_value(kind, text),
-        help=f"{docs.get(f.name, '')} (default: {default})")
+        help=_escape_percent(f"{docs.get(f.name, '')} (default: {default})"))
 
 
 def _config_from_args(ns: argparse.Namespace):
@@ -84,6 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
 
   import importlib
 
+  _put_checkout_on_path()
   for name, module_name in PLUGIN_COMMANDS.items():
     try:
       module = importlib.import_module(module_name)
@@ -91,7 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
       if e.name not in (module_name, module_name.rsplit(".", 1)[0]):
         raise
       continue  # e.g. benchmarks/ is not installed with the package
-    p = sub.add_parser(name, help=module.HELP, description=module.HELP)
+    p = sub.add_parser(name, help=_escape_percent(module.HELP), description=module.HELP)
     module.add_arguments(p)
     p.set_defaults(plugin=module)
 

@@ -36,3 +36,16 @@ def test_train_on_mjx_task_writes_results(tmp_path):
   assert [int(r["env_steps"]) for r in rows if r["seed"] == "0"] == [100, 200, 300]
   finals = [float(r["eval_return"]) for r in rows if r["env_steps"] == "300"]
   assert finals == summary["final_eval_return"]
+
+
+def test_every_subcommand_help_renders_from_any_directory(tmp_path, monkeypatch):
+  # argparse %-formats help text; a literal "%" in a docstring used to crash `--help`.
+  from mqes_jax import cli
+
+  monkeypatch.chdir(tmp_path)  # `bench` lives in benchmarks/, outside the installed package
+  parser = cli.build_parser()
+  sub = next(a for a in parser._actions if isinstance(a, __import__("argparse")._SubParsersAction))
+  assert {"train", "sweep", "report", "calibrate-sparse", "bench", "tasks", "algos"} <= set(sub.choices)
+  assert "99.9%" in parser.format_help()
+  for name, p in sub.choices.items():
+    assert p.format_help().startswith("usage: "), name
