@@ -61,6 +61,9 @@ class Trainer(NamedTuple):
   """``train(key) -> (state, metrics stacked over epochs)``"""
   evaluate: Callable
   """``evaluate(actor_params, key) -> mean deterministic return``"""
+  update: Callable
+  """``update(state, batch, key) -> (state, metrics)``: one gradient step of critic, actor and
+  temperature on a sampled batch, the function ``run_epoch`` steps with (exposed for benchmarks)."""
   transition_spec: Transition
 
 
@@ -90,7 +93,7 @@ def make_trainer(config: TrainConfig, task: Task | None = None) -> Trainer:
   algo = get_algorithm(config.algo)
   task = task or make_task(config.task, config.episode_length)
   num_outputs = config.num_quantiles if algo.critic == "quantile" else 1
-  nets = make_networks(task.obs_size, task.action_size, config.hidden_sizes, num_outputs)
+  nets = make_networks(task.obs_size, task.action_size, config.hidden_sizes, num_outputs, config.matmul_dtype)
   critic_loss_fn = losses.quantile_critic_loss if algo.critic == "quantile" else losses.scalar_critic_loss
   behaviour = make_behaviour_policy(algo, nets, config.exploration)
   target_entropy = -float(task.action_size)
@@ -240,7 +243,7 @@ def make_trainer(config: TrainConfig, task: Task | None = None) -> Trainer:
     state = init(key)
     return jax.lax.scan(run_epoch, state, jnp.arange(config.num_epochs, dtype=jnp.int32))
 
-  return Trainer(config=config, task=task, networks=nets, init=init, run_epoch=run_epoch, train=train,
+  return Trainer(config=config, task=task, networks=nets, init=init, run_epoch=run_epoch, train=train, update=update,
                  evaluate=evaluate, transition_spec=transition_spec)
 
 
