@@ -11,6 +11,9 @@ differs between their configs), and writes, into ``RUN_DIR/report`` by default:
   paper's tasks and algorithms, the paper's Table 3 value beside ours, labelled "paper (gym v2)";
 * ``cells.csv`` (one row per task x cell) and ``scores.csv`` (one row per seed): the same numbers
   in long form.
+* ``orderings.csv`` and a section of ``results.md``: for each of the paper's orderings
+  (MQES_G >= DSAC, MQES_Q >= DSAC, DSAC >= SAC) per task, whether our seeds support it, contradict
+  it, or cannot tell (95% bootstrap interval of the difference of means).
 
 A seed's score is the mean eval_return over its last K evaluations (``--last-epochs``). A cell
 whose seeds have not all reached the configured budget, or that has fewer seeds than configured,
@@ -123,6 +126,60 @@ def iqm_ci(scores: Sequence[float] | Sequence[Sequence[float]], reps: int = DEFA
   scores = list(scores)
   strata = scores if scores and np.ndim(scores[0]) >= 1 else [scores]
   return bootstrap_ci(strata, lambda x, axis=-1: iqm(x, axis=axis, method=method), reps, rng, confidence)
+
+
+# The paper's claims (Sec. 5, Table 3): MQES >= DSAC >= SAC on each task.
+PAPER_ORDERINGS = (("mqes_g", "dsac"), ("mqes_q", "dsac"), ("dsac", "sac"))
+
+
+def difference_ci(a: Sequence[float], b: Sequence[float], reps: int = DEFAULT_BOOTSTRAP, rng=DEFAULT_SEED,
+                  confidence: float = 0.95) -> tuple[float, float, float]:
+  """(mean(a) - mean(b), low, high): percentile interval of the difference of means, each group's
+  seeds resampled with replacement on their own (independent runs)."""
+  a, b = np.asarray(a, np.float64).ravel(), np.asarray(b, np.float64).ravel()
+  if a.size == 0 or b.size == 0:
+    return (math.nan, math.nan, math.nan)
+  rng = _as_rng(rng)
+  boots = (a[rng.integers(0, a.size, (reps, a.size))].mean(-1) - b[rng.integers(0, b.size, (reps, b.size))].mean(-1))
+  tail = 100.0 * (1.0 - confidence) / 2.0
+  lo, hi = np.percentile(boots, [tail, 100.0 - tail])
+  return (float(a.mean() - b.mean()), float(lo), float(hi))
+
+
+def ordering_verdict(lo: float, hi: float) -> str:
+  """A claim "A >= B" against the 95% interval of mean(A) - mean(B)."""
+  if not (math.isfinite(lo) and math.isfinite(hi)):
+    return "cannot tell"
+  if lo > 0:
+    return "supports"
+  if hi < 0:
+    return "contradicts"
+  return "cannot tell"
+
+
+def orderings(results: list[dict], reps: int = DEFAULT_BOOTSTRAP, seed: int = DEFAULT_SEED) -> list[dict]:
+  """The paper's orderings per task, judged on cells labelled by the bare algorithm name.
+
+  "supports": the interval of mean(A) - mean(B) lies above 0 (A better); "contradicts": below 0;
+  "cannot tell": it covers 0 at this number of seeds. Incomplete cells are not judged.
+  """
+  by_key = {(r["task"], r["label"]): r for r in results}
+  rows = []
+  for task in sorted({r["task"] for r in results}, key=_task_rank):
+    for better, worse in PAPER_ORDERINGS:
+      ra, rb = by_key.get((task, better)), by_key.get((task, worse))
+      if ra is None or rb is None:
+        continue
+      row = {"task": task, "claim": f"{better} >= {worse}", "seeds": f"{ra['seeds']} vs {rb['seeds']}"}
+      if not (ra["complete"] and rb["complete"]):
+        rows.append(row | {"difference": math.nan, "lo": math.nan, "hi": math.nan,
+                           "verdict": "not judged (incomplete cell)"})
+        continue
+      rng = np.random.default_rng([seed, zlib.crc32(f"{task}|{better}|{worse}".encode())])
+      d, lo, hi = difference_ci([v for v, _ in ra["scores"].values()], [v for v, _ in rb["scores"].values()],
+                                reps, rng)
+      rows.append(row | {"difference": d, "lo": lo, "hi": hi, "verdict": ordering_verdict(lo, hi)})
+  return rows
 
 
 def sample_std(x) -> float:
@@ -652,6 +709,18 @@ def write_tables(results: list[dict], out: Path, last_epochs: int, bootstrap: in
       f"{paper_label}: {paper_results.SOURCE}; the paper's tasks differ from these Brax MJX tasks "
       f"(observations, dynamics), so absolute values compare only loosely.",
   ]
+  order = orderings(results, bootstrap, seed)
+  if order:
+    lines += ["", "## The paper's orderings", "",
+              "| task | claim | seeds | mean difference [95% CI] | our runs |", "| --- | --- | --- | --- | --- |"]
+    for o in order:
+      diff = "—" if not math.isfinite(o["difference"]) else iqm_text(o["difference"], o["lo"], o["hi"])
+      lines.append(f"| {o['task']} | {o['claim']} | {o['seeds']} | {diff} | {o['verdict']} |")
+    lines += ["", "Claim \"A >= B\" (paper, Table 3) against the 95% percentile interval of mean(A) - mean(B) "
+              f"over seeds' scores ({bootstrap} bootstrap resamples, each algorithm's seeds resampled on their own): "
+              "supports = interval above 0, contradicts = below 0, cannot tell = it covers 0."]
+  paths["orderings_csv"] = out / "orderings.csv"
+  _write_csv(paths["orderings_csv"], ["task", "claim", "seeds", "difference", "lo", "hi", "verdict"], order)
   incomplete = [r for r in results if not r["complete"]]
   if incomplete:
     lines += ["", "## Incomplete cells", ""]
@@ -788,7 +857,7 @@ def report(run_dir: str | os.PathLike, out_dir: str | os.PathLike | None = None,
            f"{len(cells) - len(incomplete)} complete, {len(incomplete)} incomplete"]
   lines += [f"  incomplete: {x}" for x in incomplete]
   lines += [f"  {paths['results_md']}", f"  {paths['results_csv']}", f"  {paths['cells_csv']}",
-            f"  {paths['scores_csv']}"]
+            f"  {paths['scores_csv']}", f"  {paths['orderings_csv']}"]
   lines += [f"  {p}" for p in plot_paths.values()]
   return {"out_dir": str(out), **{k: str(v) for k, v in paths.items()},
           "plots": {t: str(p) for t, p in plot_paths.items()}, "cells": results, "incomplete": incomplete,

@@ -416,3 +416,38 @@ def test_reads_what_the_runner_writes(tmp_path):
     assert r["seeds"] == 3 and r["complete"] and r["steps_min"] == 1000
     assert r["mean"] == pytest.approx(base + 1.0)
     assert all(used == 3 for _, used in r["scores"].values())
+
+
+def test_difference_interval_and_verdicts():
+  # constant groups: every resample has the same means, so the interval is the exact difference
+  assert rp.difference_ci([5.0, 5.0, 5.0], [2.0, 2.0], reps=200, rng=0) == (3.0, 3.0, 3.0)
+  lo_a, hi_b = [10.0, 11.0, 12.0, 13.0, 14.0], [0.0, 1.0, 2.0, 3.0, 4.0]
+  d, lo, hi = rp.difference_ci(lo_a, hi_b, reps=4000, rng=1)
+  # resampled means stay inside each group's range, so the interval lies in [10 - 4, 14 - 0]
+  assert d == 10.0 and 6.0 <= lo < d < hi <= 14.0
+  assert rp.ordering_verdict(lo, hi) == "supports"
+  assert rp.ordering_verdict(*rp.difference_ci(hi_b, lo_a, reps=4000, rng=1)[1:]) == "contradicts"
+  same = [1.0, 5.0, 2.0, 8.0, 3.0]
+  d, lo, hi = rp.difference_ci(same, same, reps=4000, rng=2)
+  assert d == 0.0 and lo < 0 < hi and rp.ordering_verdict(lo, hi) == "cannot tell"
+  # brute force: a = {0, 2} resampled (2 draws) has mean 0, 1, 1, 2 with equal weight; b = {0}
+  boots = [rp.difference_ci([0.0, 2.0], [0.0], reps=1, rng=s)[1] for s in range(400)]
+  assert set(np.round(boots, 9)) == {0.0, 1.0, 2.0}
+  assert abs(np.mean(np.isclose(boots, 1.0)) - 0.5) < 0.1
+
+
+def test_orderings_section(sweep):
+  root, result = sweep
+  md = Path(result["results_md"]).read_text()
+  assert "## The paper's orderings" in md
+  with open(result["orderings_csv"]) as f:
+    rows = {(r["task"], r["claim"]): r for r in csv.DictReader(f)}
+  # ant: mqes_g (8 seeds, mean 45) vs dsac (5 seeds, mean 23 with one seed at 100): judged
+  r = rows[("ant", "mqes_g >= dsac")]
+  assert float(r["difference"]) == pytest.approx(np.mean(ANT_MQES_G) - np.mean(ANT_DSAC))
+  assert float(r["lo"]) < float(r["difference"]) < float(r["hi"])
+  assert r["verdict"] == rp.ordering_verdict(float(r["lo"]), float(r["hi"]))
+  # ant/sac has 4 of 5 seeds and point_mass/dsac 6 of 10 epochs: not judged
+  assert rows[("ant", "dsac >= sac")]["verdict"].startswith("not judged")
+  assert rows[("point_mass", "mqes_g >= dsac")]["verdict"].startswith("not judged")
+  assert ("ant", "mqes_q >= dsac") not in rows  # no mqes_q cell
