@@ -338,8 +338,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="require a GPU and use the GPU variant's defaults (seeds 1,4,16,32,64); "
                            "on a GPU these defaults apply anyway")
   parser.add_argument("--task", default=None, help="task (default: ant; --quick: point_mass)")
-  parser.add_argument("--algos", default=",".join(ALL_ALGOS),
-                      help="algorithms, comma separated; suffix +bf16 (e.g. sac+bf16) for bf16 matmuls")
+  parser.add_argument("--algos", default=",".join(ALL_ALGOS), help="algorithms, comma separated")
   parser.add_argument("--seeds", default=None,
                       help="vmapped seed counts, comma separated (default CPU 1,4,16; GPU 1,4,16,32,64)")
   parser.add_argument("--capacity", type=lambda s: int(float(s)), default=None,
@@ -348,8 +347,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
   parser.add_argument("--chunk-epochs", type=int, default=1, help="epochs (of 100 steps) per timed chunk")
   parser.add_argument("--repeats", type=int, default=None, help="minimum timed calls per measurement")
   parser.add_argument("--min-time", type=float, default=None, help="minimum timed seconds per measurement")
-  parser.add_argument("--update-algos", default="sac,dsac,sac+bf16,dsac+bf16",
-                      help="algorithms whose update is timed alone (suffix +bf16: opt-in bf16 matmuls)")
+  parser.add_argument("--update-algos", default="sac,dsac", help="algorithms whose update is timed alone")
   parser.add_argument("--env-batches", default=None, help="environment batch sizes (default 1,16,256)")
   parser.add_argument("--buffer-capacities", default=None, help="buffer capacities (default 1e3,1e5,1e6)")
   parser.add_argument("--brax-steps-per-epoch", type=int, default=None,
@@ -381,9 +379,8 @@ def options_from_args(ns, platform_name: str) -> Options:
     seeds = (1, 2) if quick else (GPU_SEEDS if on_gpu or ns.gpu else CPU_SEEDS)
   algos = _names(ns.algos)
   for a in algos + _names(ns.update_algos):
-    if _split_label(a)[0] not in ("sac", "dsac", "oac", "doac", "mqes_g", "mqes_q"):
-      raise ValueError(f"unknown algorithm {a!r}; valid: sac, dsac, oac, doac, mqes_g, mqes_q, each optionally "
-                       f"with {BF16_SUFFIX!r} (bf16 matmuls)")
+    if a not in ("sac", "dsac", "oac", "doac", "mqes_g", "mqes_q"):
+      raise ValueError(f"unknown algorithm {a!r}")
   if ns.only:
     sections = _names(ns.only)
   else:
@@ -414,25 +411,14 @@ def options_from_args(ns, platform_name: str) -> Options:
   )
 
 
-BF16_SUFFIX = "+bf16"
-
-
-def _split_label(label: str) -> tuple[str, str]:
-  """``"sac+bf16"`` -> ("sac", "bfloat16"): a benchmark label is an algorithm and its matmul dtype."""
-  if label.endswith(BF16_SUFFIX):
-    return label[: -len(BF16_SUFFIX)], "bfloat16"
-  return label, "float32"
-
-
-def _config(opts: Options, label: str, seeds: int = 1, capacity: int | None = None):
+def _config(opts: Options, algo: str, seeds: int = 1, capacity: int | None = None):
   from mqes_jax.config import TrainConfig
 
-  algo, matmul_dtype = _split_label(label)
   # steps only sizes num_epochs (unused by a chunk); eval_every lies beyond every timed epoch.
   return TrainConfig(
       task=opts.task, algo=algo, seeds=seeds, steps=100_000_000, steps_per_epoch=100, episode_length=100,
       warmup_steps=100 * opts.warmup_epochs, batch_size=256, hidden_sizes=(256, 256),
-      buffer_capacity=capacity or opts.capacity, eval_every=1_000_000_000, matmul_dtype=matmul_dtype,
+      buffer_capacity=capacity or opts.capacity, eval_every=1_000_000_000,
       epochs_per_chunk=opts.chunk_epochs).validate()
 
 
@@ -708,7 +694,7 @@ def _critic_loss_ms(opts: Options, algo: str, cfg) -> float:
   from mqes_jax import losses
   from mqes_jax.algorithms import get_algorithm
 
-  quantile = get_algorithm(_split_label(algo)[0]).critic == "quantile"
+  quantile = get_algorithm(algo).critic == "quantile"
   n = cfg.num_quantiles if quantile else 1
   fn = losses.quantile_critic_loss if quantile else losses.scalar_critic_loss
   kv, kt = jax.random.split(jax.random.key(0))
@@ -1155,17 +1141,6 @@ def summarise(results: dict, opts: Options) -> dict:
   for r in train:
     if "error" not in r and brax_sps:
       r["vs_brax"] = r["env_steps_per_s"] / brax_sps
-  for label in opts.algos:
-    name, dtype = _split_label(label)
-    for seeds in opts.seeds:
-      r, f = _row(train, algo=label, seeds=seeds), _row(train, algo=name, seeds=seeds)
-      if dtype == "bfloat16" and r and f and "error" not in r and "error" not in f:
-        r["speedup_vs_f32"] = f["chunk_s"] / r["chunk_s"]
-  for r in upd:
-    name, dtype = _split_label(r["algo"])
-    f = _row(upd, algo=name)
-    if dtype == "bfloat16" and f:
-      r["speedup_vs_f32"] = f["ms"] / r["ms"]
   for seeds in opts.seeds:
     d = _row(train, algo="dsac", seeds=seeds)
     for algo in ("mqes_g", "mqes_q"):
@@ -1199,10 +1174,9 @@ def summarise(results: dict, opts: Options) -> dict:
     r = _row(train, algo=algo, seeds=1)
     if not r:
       continue
-    name, dtype = _split_label(algo)
-    base = ("sac" if name in ("sac", "oac") else "dsac") + (BF16_SUFFIX if dtype == "bfloat16" else "")
+    base = "sac" if algo in ("sac", "oac") else "dsac"
     u = _row(upd, algo=base)
-    action = acts.get("mqes_action (mqes_g)" if name == "mqes_g" else "mqes_action (mqes_q)" if name == "mqes_q"
+    action = acts.get("mqes_action (mqes_g)" if algo == "mqes_g" else "mqes_action (mqes_q)" if algo == "mqes_q"
                       else "policy_action")
     parts = {
         "env_step_ms": env1["ms_per_batched_step"] if env1 else None,
@@ -1254,8 +1228,7 @@ def render_markdown(results: dict) -> str:
       if "error" in r:
         rows.append([r["algo"], r["seeds"], "error: " + r["error"][:80]] + [""] * 11)
         continue
-      label = r["algo"] + (f" ({_fmt(r['speedup_vs_f32'], 2)}x f32)" if r.get("speedup_vs_f32") else "")
-      rows.append([label, r["seeds"], _fmt(r["compile_s"]), _fmt(r["first_call_s"], 2),
+      rows.append([r["algo"], r["seeds"], _fmt(r["compile_s"]), _fmt(r["first_call_s"], 2),
                    _fmt(r["env_steps_per_s"]), _fmt(r["grad_steps_per_s"]), _fmt(r["env_steps_per_s_per_seed"]),
                    _fmt(r["ms_per_step"], 2), _fmt(r.get("collect_ms_per_step"), 2),
                    _fmt(r.get("vs_brax"), 2), _fmt(r.get("time_vs_dsac"), 2),
@@ -1313,12 +1286,12 @@ def render_markdown(results: dict) -> str:
   up = results.get("update", {}).get("rows")
   if up:
     comp.append(_table(["update", "ms", "sample+update in scan ms", "critic loss value+grad alone ms", "XLA MFLOP",
-                        "GFLOP/s", "of 256^3 matmul", "of MLP-shape matmul", "bf16 speedup", "compile s"],
+                        "GFLOP/s", "of 256^3 matmul", "of MLP-shape matmul", "compile s"],
                        [[r["algo"], _fmt(r["ms"], 2), _fmt(r.get("sample_and_update_in_scan_ms"), 2),
                          _fmt(r.get("critic_loss_grad_ms"), 3),
                          _fmt((r["xla_flops"] or 0) / 1e6), _fmt(r["gflops_per_s"]),
                          _fmt(r["fraction_of_matmul_256"], 2), _fmt(r["fraction_of_matmul_mlp_shapes"], 2),
-                         _fmt(r.get("speedup_vs_f32"), 2), _fmt(r["compile_s"])] for r in up]))
+                         _fmt(r["compile_s"])] for r in up]))
   en = results.get("env", {}).get("rows")
   if en:
     comp.append(_table(["env step batch", "ms per batched step", "env steps/s", "compile s"],

@@ -39,18 +39,15 @@ class ActingParams:
   """Critic outputs per member: N quantiles, or 1 for scalar critics."""
   exploration: ExplorationSettings = struct.field(pytree_node=False)
   """Exploration settings with plain Python floats (hashable static metadata)."""
-  matmul_dtype: str = struct.field(pytree_node=False, default="float32")
-  """Matmul operands the run trained with ("float32" or "bfloat16")."""
 
 
 @functools.cache
-def _networks(obs_size, action_size, hidden_sizes, num_outputs, matmul_dtype):
-  return make_networks(obs_size, action_size, hidden_sizes, num_outputs, matmul_dtype)
+def _networks(obs_size, action_size, hidden_sizes, num_outputs):
+  return make_networks(obs_size, action_size, hidden_sizes, num_outputs)
 
 
 def _nets(params: ActingParams):
-  return _networks(params.obs_size, params.action_size, params.hidden_sizes, params.num_outputs,
-                   params.matmul_dtype)
+  return _networks(params.obs_size, params.action_size, params.hidden_sizes, params.num_outputs)
 
 
 def _batched(fn, params: ActingParams, obs, key):
@@ -109,7 +106,6 @@ def acting_params_from_state(config, obs_size: int, action_size: int, actor, cri
       actor=actor, critic=critic, algo=config.algo, obs_size=obs_size, action_size=action_size,
       hidden_sizes=tuple(config.hidden_sizes),
       num_outputs=config.num_quantiles if algo.critic == "quantile" else 1,
-      matmul_dtype=config.matmul_dtype,
       exploration=_static_settings(config.exploration))
 
 

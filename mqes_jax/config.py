@@ -62,9 +62,6 @@ class TrainConfig:
   """Minibatch size of each gradient step."""
   hidden_sizes: tuple[int, ...] = (256, 256)
   """Hidden layer sizes of actor and critics."""
-  matmul_dtype: str = "float32"
-  """Matmul operands of actor and critics: "float32", or "bfloat16" (opt-in mixed precision: bf16
-  operands, f32 accumulation, f32 parameters, activations and losses; faster on CPUs with AMX)."""
   num_quantiles: int = 20
   """Quantiles N of the distributional critics (dsac, doac, mqes_*)."""
   buffer_capacity: Optional[int] = None
@@ -128,10 +125,6 @@ class TrainConfig:
       raise ValueError(f"buffer_capacity must be >= 1, got {self.buffer_capacity}")
     if not self.hidden_sizes or any(h < 1 for h in self.hidden_sizes):
       raise ValueError(f"hidden_sizes must be positive integers, got {self.hidden_sizes}")
-    from mqes_jax.networks import MATMUL_DTYPES
-
-    if self.matmul_dtype not in MATMUL_DTYPES:
-      raise ValueError(f"matmul_dtype must be one of {', '.join(MATMUL_DTYPES)}, got {self.matmul_dtype!r}")
     if self.seed < 0:
       raise ValueError(f"seed must be >= 0, got {self.seed}")
     self.exploration.validate()

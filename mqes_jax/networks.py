@@ -16,45 +16,26 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # as in the SAC and DSAC reference implementations
-MATMUL_DTYPES = ("float32", "bfloat16")
-
-
-def bfloat16_dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
-  """A dense layer's matmul with bf16 operands and an f32 result (f32 accumulation).
-
-  Parameters, biases, activations and every loss stay f32; only the matmul inputs are rounded.
-  """
-  del preferred_element_type
-  return jax.lax.dot_general(lhs.astype(jnp.bfloat16), rhs.astype(jnp.bfloat16), dimension_numbers,
-                             precision=precision, preferred_element_type=jnp.float32)
-
-
-def _dense(features: int, matmul_dtype: str) -> nn.Dense:
-  if matmul_dtype == "bfloat16":
-    return nn.Dense(features, dot_general=bfloat16_dot_general)
-  return nn.Dense(features)
 
 
 class MLP(nn.Module):
   hidden_sizes: Sequence[int]
   out_size: int
-  matmul_dtype: str = "float32"
 
   @nn.compact
   def __call__(self, x):
     for h in self.hidden_sizes:
-      x = nn.relu(_dense(h, self.matmul_dtype)(x))
-    return _dense(self.out_size, self.matmul_dtype)(x)
+      x = nn.relu(nn.Dense(h)(x))
+    return nn.Dense(self.out_size)(x)
 
 
 class GaussianActor(nn.Module):
   hidden_sizes: Sequence[int]
   action_size: int
-  matmul_dtype: str = "float32"
 
   @nn.compact
   def __call__(self, obs):
-    out = MLP(self.hidden_sizes, 2 * self.action_size, self.matmul_dtype)(obs)
+    out = MLP(self.hidden_sizes, 2 * self.action_size)(obs)
     mu, log_std = jnp.split(out, 2, axis=-1)
     return mu, jnp.exp(jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX))
 
@@ -62,7 +43,6 @@ class GaussianActor(nn.Module):
 class TwinCritic(nn.Module):
   hidden_sizes: Sequence[int]
   num_outputs: int
-  matmul_dtype: str = "float32"
 
   @nn.compact
   def __call__(self, obs, action):
@@ -74,7 +54,7 @@ class TwinCritic(nn.Module):
         out_axes=-2,
         axis_size=2,
     )
-    return ensemble(self.hidden_sizes, self.num_outputs, self.matmul_dtype)(jnp.concatenate([obs, action], axis=-1))
+    return ensemble(self.hidden_sizes, self.num_outputs)(jnp.concatenate([obs, action], axis=-1))
 
 
 class Networks(NamedTuple):
@@ -88,12 +68,9 @@ class Networks(NamedTuple):
   action_size: int
 
 
-def make_networks(obs_size: int, action_size: int, hidden_sizes: Sequence[int], num_outputs: int,
-                  matmul_dtype: str = "float32") -> Networks:
-  if matmul_dtype not in MATMUL_DTYPES:
-    raise ValueError(f"matmul_dtype must be one of {', '.join(MATMUL_DTYPES)}, got {matmul_dtype!r}")
-  actor = GaussianActor(tuple(hidden_sizes), action_size, matmul_dtype)
-  critic = TwinCritic(tuple(hidden_sizes), num_outputs, matmul_dtype)
+def make_networks(obs_size: int, action_size: int, hidden_sizes: Sequence[int], num_outputs: int) -> Networks:
+  actor = GaussianActor(tuple(hidden_sizes), action_size)
+  critic = TwinCritic(tuple(hidden_sizes), num_outputs)
   obs0, act0 = jnp.zeros((obs_size,)), jnp.zeros((action_size,))
   return Networks(
       actor_init=lambda key: actor.init(key, obs0),

@@ -93,7 +93,7 @@ def make_trainer(config: TrainConfig, task: Task | None = None) -> Trainer:
   algo = get_algorithm(config.algo)
   task = task or make_task(config.task, config.episode_length)
   num_outputs = config.num_quantiles if algo.critic == "quantile" else 1
-  nets = make_networks(task.obs_size, task.action_size, config.hidden_sizes, num_outputs, config.matmul_dtype)
+  nets = make_networks(task.obs_size, task.action_size, config.hidden_sizes, num_outputs)
   critic_loss_fn = losses.quantile_critic_loss if algo.critic == "quantile" else losses.scalar_critic_loss
   behaviour = make_behaviour_policy(algo, nets, config.exploration)
   target_entropy = -float(task.action_size)

@@ -95,7 +95,6 @@ def test_pure_train_function_vmaps_over_keys():
     (["--seeds", "0"], "seeds must be"),
     (["--steps", "150"], "multiple of steps_per_epoch"),
     (["--variant", "cauchy"], "gaussian"),
-    (["--matmul-dtype", "float16"], "float32, bfloat16"),
 ])
 def test_bad_arguments_are_refused_before_compiling(argv, message, capsys, monkeypatch):
   import mqes_jax.runner as runner
@@ -103,20 +102,3 @@ def test_bad_arguments_are_refused_before_compiling(argv, message, capsys, monke
   monkeypatch.setattr(runner, "train_run", lambda *a, **k: pytest.fail("compiled despite bad arguments"))
   assert cli.main(["train", *argv, "--out", "/nonexistent"]) == 2
   assert message in capsys.readouterr().err
-
-
-def test_bfloat16_matmuls_keep_f32_parameters_and_stay_close_to_f32():
-  from mqes_jax.networks import make_networks
-
-  f32 = make_networks(7, 3, (64, 64), 5)
-  bf16 = make_networks(7, 3, (64, 64), 5, matmul_dtype="bfloat16")
-  params = f32.critic_init(jax.random.key(0))
-  assert jax.tree.structure(params) == jax.tree.structure(bf16.critic_init(jax.random.key(0)))
-  obs, act = jax.random.normal(jax.random.key(1), (32, 7)), jax.random.uniform(jax.random.key(2), (32, 3))
-  z32, z16 = f32.critic_apply(params, obs, act), bf16.critic_apply(params, obs, act)
-  assert z16.dtype == jnp.float32 and z16.shape == z32.shape == (32, 2, 5)
-  # bf16 keeps 8 mantissa bits: relative error per matmul ~2^-9, a few layers ~1e-2.
-  np.testing.assert_allclose(z16, z32, rtol=0, atol=3e-2 * float(jnp.abs(z32).max()))
-  assert not np.array_equal(z16, z32)  # the option really changes the matmuls
-  grads = jax.grad(lambda p: bf16.critic_apply(p, obs, act).sum())(params)
-  assert all(g.dtype == jnp.float32 for g in jax.tree.leaves(grads))
