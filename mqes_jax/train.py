@@ -176,9 +176,10 @@ def make_trainer(config: TrainConfig, task: Task | None = None) -> Trainer:
     return state, metrics
 
   # -- one environment step (+ one gradient step when learning) -------------------------------------
-  def env_step(state: SeedState, learn):
-    """One environment step, then one gradient step if ``learn`` (an unbatched bool: a real branch)."""
-    key, k_act, k_env, k_update = jax.random.split(state.key, 4)
+  def env_step(state: SeedState, learn, fresh):
+    """One environment step (resetting to ``fresh`` if the episode ends), then one gradient step if
+    ``learn`` (an unbatched bool: a real branch)."""
+    key, k_act, k_update = jax.random.split(state.key, 3)
     obs = state.env.obs
 
     def explore(_):
@@ -189,7 +190,7 @@ def make_trainer(config: TrainConfig, task: Task | None = None) -> Trainer:
       return squashed_sample(*nets.actor_apply(state.actor_params, obs), k_act), _nan_like(diagnostics)
 
     action, diagnostics = jax.lax.cond(learn, explore, warm_up, None)
-    env, transition, info = task.step(state.env, action, k_env)
+    env, transition, info = task.step_to(state.env, action, fresh)
     state = state.replace(env=env, key=key, env_steps=state.env_steps + 1,
                           buffer=replay_buffer.add(state.buffer, transition))
 
@@ -206,7 +207,18 @@ def make_trainer(config: TrainConfig, task: Task | None = None) -> Trainer:
 
   def run_epoch(state: SeedState, epoch_index):
     learn = epoch_index >= config.warmup_epochs
-    state, m = jax.lax.scan(lambda s, _: env_step(s, learn), state, None, config.steps_per_epoch)
+    key, k_resets = jax.random.split(state.key)
+    # The initial states of this epoch's resets, drawn in one batched call rather than one per step
+    # (on a GPU a reset costs as much latency as a step). At most one episode ends per step, so the
+    # k-th reset of the epoch takes row k: every reset is still a fresh, independent draw.
+    resets = jax.vmap(task.reset)(jax.random.split(k_resets, config.steps_per_epoch))
+
+    def step(carry, _):
+      s, used = carry
+      s, m = env_step(s, learn, jax.tree.map(lambda x: x[used], resets))
+      return (s, used + m["done"].astype(jnp.int32)), m
+
+    (state, _), m = jax.lax.scan(step, (state.replace(key=key), jnp.int32(0)), None, config.steps_per_epoch)
     done = m.pop("done")
     returns = m.pop("episode_return")
     episodes = jnp.sum(done)

@@ -71,11 +71,11 @@ def test_sparse_names_and_errors():
 def sparse_ant_probe():
   """A sparse-Ant episode step whose threshold is an argument (one program for all thresholds)."""
   base_env = make_task("sparse_ant").env.env  # the Brax Ant inside the registered wrapper
-  reset, _ = make_episode_fns(sparse.SparseReward(base_env, "ant", 0.0), 10)
+  reset = make_episode_fns(sparse.SparseReward(base_env, "ant", 0.0), 10).reset
 
   @jax.jit
   def step(state, action, key, threshold):
-    _, episode_step = make_episode_fns(sparse.SparseReward(base_env, "ant", threshold), 10)
+    episode_step = make_episode_fns(sparse.SparseReward(base_env, "ant", threshold), 10).step
     return episode_step(state, action, key)
 
   return jax.jit(reset), step, base_env.dt

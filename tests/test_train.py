@@ -102,3 +102,27 @@ def test_bad_arguments_are_refused_before_compiling(argv, message, capsys, monke
   monkeypatch.setattr(runner, "train_run", lambda *a, **k: pytest.fail("compiled despite bad arguments"))
   assert cli.main(["train", *argv, "--out", "/nonexistent"]) == 2
   assert message in capsys.readouterr().err
+
+
+def test_resets_of_an_epoch_are_distinct_fresh_draws():
+  # Episodes of 10 steps: 10 resets per 100-step epoch. The loop draws the epoch's initial states in
+  # one batched call; the k-th reset of the epoch must start from row k of that draw.
+  cfg = dataclasses.replace(SMALL, seeds=1, episode_length=10)
+  trainer = make_trainer(cfg)
+  state = jax.jit(trainer.init)(jax.random.key(0))
+  _, k_resets = jax.random.split(state.key)
+  expected = jax.vmap(trainer.task.reset)(jax.random.split(k_resets, cfg.steps_per_epoch)).obs
+  state, _ = jax.jit(trainer.run_epoch)(state, jnp.int32(0))
+  data = jax.tree.map(np.asarray, state.buffer.data)
+  starts = data.obs[10:100:10]  # first observation of episodes 2..10 of the epoch
+  np.testing.assert_array_equal(starts, np.asarray(expected[:9]))
+  assert len({tuple(np.round(o, 6)) for o in starts}) == 9  # nine different initial states
+  # the stored next_obs at each episode end is the true last observation, not the reset one
+  ends = data.next_obs[9:99:10]
+  assert not np.any(np.all(np.isclose(ends, starts), axis=-1))
+  # a reset outside the loop from the same key gives the same state: step_to(reset(k)) == step(k)
+  s0 = trainer.task.reset(jax.random.key(3))
+  a = jnp.zeros(trainer.task.action_size)
+  via_key = trainer.task.step(s0, a, jax.random.key(4))
+  via_fresh = trainer.task.step_to(s0, a, trainer.task.reset(jax.random.key(4)))
+  jax.tree.map(np.testing.assert_array_equal, via_key, via_fresh)

@@ -9,7 +9,7 @@ from mqes_jax.envs.tasks import (
     task_descriptions,
     task_names,
 )
-from mqes_jax.envs.time_limit import EpisodeState, StepInfo, Transition, make_episode_fns
+from mqes_jax.envs.time_limit import EpisodeFns, EpisodeState, StepInfo, Transition, make_episode_fns
 
 __all__ = [
     "DEFAULT_EPISODE_LENGTH",
@@ -18,6 +18,7 @@ __all__ = [
     "Task",
     "Transition",
     "check_task_name",
+    "EpisodeFns",
     "make_episode_fns",
     "make_task",
     "register_task",

@@ -5,7 +5,9 @@ the observation with the reset one (and always resets to the same initial state)
 learning we need the opposite: the stored ``next_obs`` is the true observation reached by the
 action (from before the reset), ``terminated`` is the environment's own terminal flag only, and a
 time-limit truncation ends the episode without being a terminal state (the critic bootstraps
-through it). Each reset draws a fresh initial state from a key supplied by the caller.
+through it). Each reset starts from a fresh initial state supplied by the caller: ``step`` draws
+it from a key; ``step_to`` takes one drawn beforehand, so a loop can draw the initial states of
+many steps in one batched call (on a GPU a reset per step costs as much latency as the step).
 """
 
 from __future__ import annotations
@@ -60,12 +62,18 @@ def _canonical(tree):
   return jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.result_type(x)), tree)
 
 
-def make_episode_fns(env, episode_length: int):
-  """Returns pure ``reset(key) -> EpisodeState`` and ``step(state, action, key)``.
+class EpisodeFns(NamedTuple):
+  reset: Callable
+  """``reset(key) -> EpisodeState``"""
+  step: Callable
+  """``step(state, action, key) -> (next_state, transition, info)``: ``step_to`` with ``reset(key)``."""
+  step_to: Callable
+  """``step_to(state, action, fresh) -> (next_state, transition, info)``; where the episode ended,
+  ``next_state`` is ``fresh`` (an ``EpisodeState`` from ``reset``)."""
 
-  ``step`` returns ``(next_state, transition, info)``; ``next_state`` has already been reset where
-  the episode ended, with a fresh initial state drawn from ``key``.
-  """
+
+def make_episode_fns(env, episode_length: int) -> EpisodeFns:
+  """Pure ``reset``, ``step`` and ``step_to`` of episodes of ``env`` with a time limit."""
   if episode_length < 1:
     raise ValueError(f"episode_length must be >= 1, got {episode_length}")
 
@@ -77,7 +85,7 @@ def make_episode_fns(env, episode_length: int):
         episode_return=jnp.zeros((), jnp.float32),
     )
 
-  def step(state: EpisodeState, action: jax.Array, key: jax.Array):
+  def step_to(state: EpisodeState, action: jax.Array, fresh: EpisodeState):
     next_env_state = _canonical(env.step(state.env_state, action))
     steps = state.steps + 1
     reward = next_env_state.reward.astype(jnp.float32)
@@ -97,11 +105,13 @@ def make_episode_fns(env, episode_length: int):
     )
     info = StepInfo(done=done, truncated=truncated, episode_return=episode_return)
 
-    fresh = reset(key)
     continued = EpisodeState(env_state=next_env_state, steps=steps, episode_return=episode_return)
     # Brax states carry per-step bookkeeping (done, reward, metrics) that differ from reset's only
     # in value, so a leafwise select keeps the pytree and avals fixed.
     next_state = jax.tree.map(lambda a, b: jnp.where(done > 0, a, b), fresh, continued)
     return next_state, transition, info
 
-  return reset, step
+  def step(state: EpisodeState, action: jax.Array, key: jax.Array):
+    return step_to(state, action, reset(key))
+
+  return EpisodeFns(reset=reset, step=step, step_to=step_to)
