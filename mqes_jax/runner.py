@@ -53,13 +53,34 @@ def traced_field_names() -> dict[str, str]:
   return names
 
 
+# A grid may also vary "algo" among algorithms that train the same critic as ``config.algo``:
+# their members share the program and differ in the behaviour policy (``SeedState.behaviour_index``).
+GRID_ALGO = "algo"
+
+
+def behaviour_algos(config: TrainConfig, grid: Sequence[dict] | None = None) -> tuple[str, ...] | None:
+  """The algorithms a grid's "algo" entries name, in first-seen order (None: the grid has none)."""
+  names = [p[GRID_ALGO] for p in grid or [] if GRID_ALGO in p]
+  if not names:
+    return None
+  if len(names) != len(grid):
+    raise ValueError(f"grid field {GRID_ALGO!r} must be set in every grid point or in none")
+  return tuple(dict.fromkeys(names))
+
+
 def grid_members(config: TrainConfig, grid: Sequence[dict] | None = None) -> list[dict]:
   """The vmapped members of a run: every grid point x every seed, as labels {"seed": id, **point}."""
+  from mqes_jax.train import check_behaviour_algos
+
   valid = traced_field_names()
   for point in grid or []:
     for name in point:
-      if name not in valid:
-        raise ValueError(f"grid field {name!r} is not a traced hyperparameter; valid: {', '.join(valid)}")
+      if name not in valid and name != GRID_ALGO:
+        raise ValueError(f"grid field {name!r} is not a traced hyperparameter; valid: "
+                         f"{', '.join([*valid, GRID_ALGO])}")
+  names = behaviour_algos(config, grid)
+  if names:
+    check_behaviour_algos(config.algo, names)
   return [{"seed": config.seed + i, **point} for point in (grid or [{}]) for i in range(config.seeds)]
 
 
@@ -74,7 +95,9 @@ def member_inputs(config: TrainConfig, members: Sequence[dict]):
   keys = jnp.stack([jax.random.key(m["seed"]) for m in members])
   learning = stack([settings(m, "learning", config.learning) for m in members])
   exploration = stack([settings(m, "exploration", config.exploration) for m in members])
-  return keys, learning, exploration
+  names = list(dict.fromkeys(m[GRID_ALGO] for m in members if GRID_ALGO in m)) or [config.algo]
+  index = jnp.asarray([names.index(m.get(GRID_ALGO, config.algo)) for m in members], jnp.int32)
+  return keys, learning, exploration, index
 
 
 def make_chunk_fn(trainer: Trainer, chunk_epochs: int):
@@ -214,7 +237,9 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
   devices: the seed axis is sharded over these (default: all visible devices).
   max_chunks: stop after this many chunks (for tests of interruption).
   grid: points of traced hyperparameters (e.g. [{"exploration_ratio": 0.4}, ...]); every point
-    x every seed is one member of the same vmapped program.
+    x every seed is one member of the same vmapped program. A point may set "algo" to an
+    algorithm with config.algo's critic kind: e.g. [{"algo": "dsac"}, {"algo": "mqes_g"},
+    {"algo": "mqes_q"}] runs the three as members of one program (metrics rows carry "algo").
   """
   from mqes_jax import checkpoint
 
@@ -228,7 +253,7 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
     return {"summary": json.loads((out / "summary.json").read_text()), "states": None,
             "rows": _read_rows(out / "metrics.csv", config.num_epochs), "trainer": None, "skipped": True}
 
-  trainer = make_trainer(config)
+  trainer = make_trainer(config, behaviour_algos=behaviour_algos(config, grid))
   n = len(members)
   item_bytes = replay_buffer.bytes_per_item(trainer.transition_spec)
   log(f"replay buffer: {n} members (seeds x grid) x {config.capacity:,} transitions x {item_bytes} B = "

@@ -20,7 +20,7 @@ import optax
 from flax import struct
 
 from mqes_jax import losses, replay_buffer
-from mqes_jax.algorithms import get_algorithm
+from mqes_jax.algorithms import ALGORITHMS, get_algorithm
 from mqes_jax.behaviour import make_behaviour_policy
 from mqes_jax.config import TrainConfig
 from mqes_jax.envs import EpisodeState, Task, Transition, make_task
@@ -47,6 +47,8 @@ class SeedState:
   """ExplorationSettings with array leaves (traced)."""
   env_steps: jax.Array
   grad_steps: jax.Array
+  behaviour_index: jax.Array
+  """Index into ``Trainer.behaviour_algos``: the algorithm whose behaviour policy this member uses."""
 
 
 class Trainer(NamedTuple):
@@ -54,7 +56,7 @@ class Trainer(NamedTuple):
   task: Task
   networks: Networks
   init: Callable
-  """``init(key, learning=None, exploration=None) -> SeedState``"""
+  """``init(key, learning=None, exploration=None, behaviour_index=0) -> SeedState``"""
   run_epoch: Callable
   """``run_epoch(state, epoch_index) -> (state, metrics)``; epoch_index is a shared int32."""
   train: Callable
@@ -65,6 +67,8 @@ class Trainer(NamedTuple):
   """``update(state, batch, key) -> (state, metrics)``: one gradient step of critic, actor and
   temperature on a sampled batch, the function ``run_epoch`` steps with (exposed for benchmarks)."""
   transition_spec: Transition
+  behaviour_algos: tuple[str, ...]
+  """Algorithms whose behaviour policies members may use (one critic kind; default: config.algo)."""
 
 
 UPDATE_METRICS = ("critic_loss", "actor_loss", "alpha", "entropy", "q_mean")
@@ -88,14 +92,45 @@ def _as_arrays(tree):
   return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), tree)
 
 
-def make_trainer(config: TrainConfig, task: Task | None = None) -> Trainer:
+def _union_diagnostics(policies, *args):
+  """Diagnostics of every policy in one structure (NaN where a policy has no such entry), so
+  ``lax.switch`` over the policies has one output type."""
+  shapes = [jax.eval_shape(p, *args)[1] for p in policies]
+  union = {}
+  for s in shapes:
+    for k, v in s.items():
+      if k in union and (union[k].shape, union[k].dtype) != (v.shape, v.dtype):
+        raise ValueError(f"diagnostic {k!r} differs between behaviour policies: {union[k]} vs {v}")
+      union.setdefault(k, v)
+  return union
+
+
+def check_behaviour_algos(algo: str, behaviour_algos) -> tuple[str, ...]:
+  """Algorithms that may share one program with ``algo``: those that train the same critic."""
+  names = tuple(behaviour_algos or (algo,))
+  critic = get_algorithm(algo).critic
+  for name in names:
+    if get_algorithm(name).critic != critic:
+      same = [a for a, v in ALGORITHMS.items() if v.critic == critic]
+      raise ValueError(f"algorithm {name!r} trains {get_algorithm(name).critic} critics and cannot share a program "
+                       f"with {algo!r} ({critic} critics); valid: {', '.join(same)}")
+  if len(set(names)) != len(names):
+    raise ValueError(f"behaviour algorithms repeat: {names}")
+  return names
+
+
+def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=None) -> Trainer:
+  """The training functions of ``config``. ``behaviour_algos`` (default ``(config.algo,)``): the
+  algorithms members of one program may explore with, chosen per member by ``behaviour_index``;
+  all train ``config.algo``'s critic kind (e.g. dsac, mqes_g and mqes_q in one program)."""
   config.validate()
+  behaviour_algos = check_behaviour_algos(config.algo, behaviour_algos)
   algo = get_algorithm(config.algo)
   task = task or make_task(config.task, config.episode_length)
   num_outputs = config.num_quantiles if algo.critic == "quantile" else 1
   nets = make_networks(task.obs_size, task.action_size, config.hidden_sizes, num_outputs)
   critic_loss_fn = losses.quantile_critic_loss if algo.critic == "quantile" else losses.scalar_critic_loss
-  behaviour = make_behaviour_policy(algo, nets, config.exploration)
+  policies = [make_behaviour_policy(get_algorithm(a), nets, config.exploration) for a in behaviour_algos]
   target_entropy = -float(task.action_size)
   optimiser = _adam()
 
@@ -107,7 +142,7 @@ def make_trainer(config: TrainConfig, task: Task | None = None) -> Trainer:
       terminated=jax.ShapeDtypeStruct((), jnp.float32),
   )
 
-  def init(key, learning=None, exploration=None) -> SeedState:
+  def init(key, learning=None, exploration=None, behaviour_index=0) -> SeedState:
     learning = _as_arrays(config.learning if learning is None else learning)
     exploration = config.exploration if exploration is None else exploration
     exploration = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), exploration)
@@ -130,6 +165,7 @@ def make_trainer(config: TrainConfig, task: Task | None = None) -> Trainer:
         exploration=exploration,
         env_steps=jnp.zeros((), jnp.int32),
         grad_steps=jnp.zeros((), jnp.int32),
+        behaviour_index=jnp.asarray(behaviour_index, jnp.int32),
     )
 
   # -- gradient step -------------------------------------------------------------------------------
@@ -182,8 +218,22 @@ def make_trainer(config: TrainConfig, task: Task | None = None) -> Trainer:
     key, k_act, k_update = jax.random.split(state.key, 3)
     obs = state.env.obs
 
+    args = (state.actor_params, state.critic_params, obs, k_act, state.exploration)
+
     def explore(_):
-      return behaviour(state.actor_params, state.critic_params, obs, k_act, state.exploration)
+      if len(policies) == 1:
+        return policies[0](*args)
+      # Under vmap over members this computes every policy and selects: cheap where a step is
+      # latency-bound (a GPU), and it lets seeds of several algorithms share one program.
+      union = _union_diagnostics(policies, *args)
+
+      def branch(policy):
+        def run(_):
+          action, diag = policy(*args)
+          return action, {k: diag[k] if k in diag else jnp.full(v.shape, jnp.nan, v.dtype) for k, v in union.items()}
+        return run
+
+      return jax.lax.switch(state.behaviour_index, [branch(p) for p in policies], None)
 
     def warm_up(_):  # the untrained policy, unshifted; diagnostics are NaN
       diagnostics = jax.eval_shape(explore, None)[1]
@@ -256,7 +306,7 @@ def make_trainer(config: TrainConfig, task: Task | None = None) -> Trainer:
     return jax.lax.scan(run_epoch, state, jnp.arange(config.num_epochs, dtype=jnp.int32))
 
   return Trainer(config=config, task=task, networks=nets, init=init, run_epoch=run_epoch, train=train, update=update,
-                 evaluate=evaluate, transition_spec=transition_spec)
+                 evaluate=evaluate, transition_spec=transition_spec, behaviour_algos=behaviour_algos)
 
 
 def make_train(config: TrainConfig) -> Callable:

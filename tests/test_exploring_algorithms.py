@@ -104,3 +104,38 @@ def test_mqes_action_refuses_scalar_critics(runs):
   params = mqes_jax.load_params(runs["oac"][0])
   with pytest.raises(ValueError, match="quantile critics"):
     mqes_jax.mqes_action(params, jnp.zeros(params.obs_size), jax.random.key(0))
+
+
+def test_algorithms_as_members_of_one_program_match_their_own_runs(runs, tmp_path):
+  # dsac, mqes_g and mqes_q train the same critics: one program runs them as members (a grid over
+  # "algo"); each member must follow its own algorithm (to float precision: the batched program
+  # rounds differently), and the report must see one cell per algorithm.
+  from mqes_jax import report
+
+  grid = [{"algo": "mqes_g"}, {"algo": "dsac"}, {"algo": "mqes_q"}]
+  merged = train_run(dataclasses.replace(BASE, algo="dsac"), tmp_path / "merged", progress=False, grid=grid)
+  assert merged["trainer"].behaviour_algos == ("mqes_g", "dsac", "mqes_q")
+  np.testing.assert_array_equal(merged["states"].behaviour_index, [0, 0, 1, 1, 2, 2])
+  for algo in ("mqes_g", "mqes_q"):
+    alone = runs[algo][1]["rows"]
+    for seed in (0, 1):
+      a = [r for r in merged["rows"] if r["algo"] == algo and r["seed"] == seed]
+      b = [r for r in alone if r["seed"] == seed]
+      assert len(a) == len(b) == BASE.num_epochs
+      for k in ("eval_return", "train_return", "critic_loss", "shift_sigma_norm", "phi"):
+        np.testing.assert_allclose([r[k] for r in a], [r[k] for r in b], rtol=1e-4, atol=1e-4, err_msg=(algo, k))
+  dsac_rows = [r for r in merged["rows"] if r["algo"] == "dsac"]
+  assert all(r["shift_sigma_norm"] != r["shift_sigma_norm"] for r in dsac_rows)  # no shift: NaN diagnostics
+  cells = report.load_cells(tmp_path / "merged")
+  assert sorted((c.task, c.algo, c.label) for c in cells) == [
+      ("point_mass", a, a) for a in ("dsac", "mqes_g", "mqes_q")]
+  assert all(sorted(c.seeds) == [0, 1] and c.complete for c in cells)
+
+
+def test_algorithms_with_other_critics_cannot_share_a_program():
+  from mqes_jax.runner import grid_members
+
+  with pytest.raises(ValueError, match="scalar critics and cannot share a program with 'dsac'.*valid: dsac, doac"):
+    grid_members(dataclasses.replace(BASE, algo="dsac"), [{"algo": "sac"}, {"algo": "mqes_g"}])
+  with pytest.raises(ValueError, match="every grid point or in none"):
+    grid_members(dataclasses.replace(BASE, algo="dsac"), [{"algo": "dsac"}, {"exploration_ratio": 0.4}])
