@@ -1,19 +1,22 @@
 #!/usr/bin/env bash
 # Table 3 cells on one GPU (device tool), one process per (task, algo), all at once.
 #
-#   bash experiments/gpu_table3.sh TASKS [ALGOS]        (TASKS, ALGOS: comma separated)
+#   bash experiments/gpu_table3.sh TASKS ["GROUP GROUP ..."]   (TASKS comma separated; each GROUP is a
+#        comma-separated list of algorithms run as one program with --share-programs; default
+#        "sac dsac,mqes_g,mqes_q": two programs per task, the second holding 3 algorithms x 5 seeds)
 #   env: SEEDS (5), DEADLINE_S (540: every run is stopped this many seconds after the start, so its
 #        finished epochs come back within the device's 600 s per call), XLA_FLAGS (passed through)
 #
-# Why one process per cell: on one GPU a run is latency-bound (host round trips per step), so
-# several programs sharing the card overlap; results per cell are those of `mqes-jax sweep`.
+# One process per group, all at once; results are those of `mqes-jax sweep`. Seen on an H100
+# (2026-12-14): ant-like tasks are latency-bound (seeds nearly free, hence the shared programs);
+# humanoid-like tasks kept the card at 100% with 4 processes and ran far slower than 1 process.
 # Runs write under /tmp (checkpoints hold the replay buffer, far too big to return); the small
 # files (config.json, metrics.csv, summary.json) and each run's log are copied to $OUT/table3.
 set -u
 start=$(date +%s)
 source benchmarks/device_setup.sh || exit 1
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
-tasks=$1; algos=${2:-sac,dsac,mqes_g,mqes_q}; seeds=${SEEDS:-5}; deadline=${DEADLINE_S:-540}
+tasks=$1; groups=${2:-"sac dsac,mqes_g,mqes_q"}; seeds=${SEEDS:-5}; deadline=${DEADLINE_S:-540}
 work=/tmp/table3; logs=$OUT/table3/logs; mkdir -p "$work" "$logs"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$logs/card.txt"
 echo "XLA_FLAGS=${XLA_FLAGS:-}" >> "$logs/card.txt"
@@ -21,11 +24,11 @@ nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 15 
 util_pid=$!
 left=$(( deadline - ($(date +%s) - start) ))
 for t in ${tasks//,/ }; do
-  for a in ${algos//,/ }; do
+  for a in $groups; do
     (
       s=$(date +%s)
       timeout --signal=TERM "$left" python3 -m mqes_jax.cli sweep experiments/table3.toml --tasks "$t" \
-        --algos "$a" --seeds "$seeds" --out "$work" --no-progress > "$logs/$t-$a.log" 2>&1
+        --algos "$a" --share-programs --seeds "$seeds" --out "$work" --no-progress > "$logs/$t-${a//,/+}.log" 2>&1
       echo "$t $a rc=$? wall_s=$(( $(date +%s) - s ))" | tee -a "$logs/walls.txt"
     ) &
   done

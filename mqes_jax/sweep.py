@@ -24,6 +24,11 @@ File format (TOML)::
 
     [grid]                      # traced settings: the cartesian product runs inside each cell
     exploration_ratio = [0.2, 0.4, 0.8]
+
+    share_programs = true       # optional: per task, algorithms that train the same critic
+                                # (e.g. dsac, mqes_g, mqes_q) run as members of one program, in
+                                # OUT/<task>/dsac+mqes_g+mqes_q; worth it on a GPU, where a step
+                                # is latency-bound, not on a CPU (members cost compute there)
 """
 
 from __future__ import annotations
@@ -43,7 +48,8 @@ from mqes_jax.envs import check_task_name
 
 HELP = "run a sweep of tasks x algorithms x seeds (x grid) from a TOML file; rerun to resume"
 
-TOP_KEYS = {"name", "tasks", "algos", "seeds", "seed", "config", "task", "algo", "grid", "out", "description"}
+TOP_KEYS = {"name", "tasks", "algos", "seeds", "seed", "config", "task", "algo", "grid", "out", "description",
+            "share_programs"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,7 +82,7 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
   unknown = sorted(set(spec) - TOP_KEYS)
   if unknown:
     raise ValueError(f"{path}: unknown key(s) {unknown}; valid: {sorted(TOP_KEYS)}")
-  for key in ("tasks", "algos", "seeds", "seed", "out"):
+  for key in ("tasks", "algos", "seeds", "seed", "out", "share_programs"):
     if overrides.get(key) is not None:
       spec[key] = overrides.pop(key)
   name = spec.get("name", path.stem)
@@ -93,20 +99,48 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
       raise ValueError(f"{path}: grid.{k} must be a non-empty list, got {v!r}")
   grid = tuple(dict(zip(grid_spec, values)) for values in itertools.product(*grid_spec.values())) if grid_spec else ()
 
+  if grid and "algo" in grid_spec:
+    raise ValueError(f"{path}: grid.algo is not allowed; list algorithms in 'algos' (and set share_programs)")
+  share = spec.get("share_programs", False)
+  if not isinstance(share, bool):
+    raise ValueError(f"{path}: share_programs must be true or false, got {share!r}")
+  groups = _program_groups(algos) if share else [[a] for a in algos]
+
+  def algo_settings(task, group):
+    settings = [spec.get("algo", {}).get(a, {}) for a in group]
+    if any(s != settings[0] for s in settings):
+      raise ValueError(f"{path}: algorithms {group} share a program (share_programs) but their [algo.*] settings "
+                       f"differ: {settings}; give them the same settings or set share_programs = false")
+    return settings[0]
+
   cells = []
-  for task, algo in itertools.product(tasks, algos):
-    flat = {**spec.get("config", {}), **spec.get("task", {}).get(task, {}), **spec.get("algo", {}).get(algo, {}),
+  for task, group in itertools.product(tasks, groups):
+    flat = {**spec.get("config", {}), **spec.get("task", {}).get(task, {}), **algo_settings(task, group),
             **{k: v for k, v in overrides.items() if v is not None}}
-    flat |= {"task": task, "algo": algo, "seeds": spec.get("seeds", 5), "seed": spec.get("seed", 0)}
+    flat |= {"task": task, "algo": group[0], "seeds": spec.get("seeds", 5), "seed": spec.get("seed", 0)}
     if "steps" in overrides and overrides["steps"] is not None:
       flat["steps"] = overrides["steps"]
     config = config_from_flat(flat).validate()
-    cells.append(Cell(task, algo, config, grid))
-  if grid:  # checked here, before anything compiles
-    from mqes_jax.runner import grid_members
+    cell_grid = grid
+    if len(group) > 1:
+      cell_grid = tuple({**p, "algo": a} for p in (grid or ({},)) for a in group)
+    cells.append(Cell(task, "+".join(group), config, cell_grid))
+  from mqes_jax.runner import grid_members
 
-    grid_members(cells[0].config, grid)
+  for cell in cells:  # checked here, before anything compiles
+    if cell.grid:
+      grid_members(cell.config, cell.grid)
   return Sweep(name=name, out=Path(spec.get("out", f"runs/{name}")), cells=tuple(cells))
+
+
+def _program_groups(algos: list[str]) -> list[list[str]]:
+  """Algorithms grouped by the critic they train, in the order first listed."""
+  from mqes_jax.algorithms import get_algorithm
+
+  groups: dict[str, list[str]] = {}
+  for a in algos:
+    groups.setdefault(get_algorithm(a).critic, []).append(a)
+  return list(groups.values())
 
 
 def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s: float | None = 300.0) -> dict:
@@ -146,11 +180,15 @@ def add_arguments(parser) -> None:
   parser.add_argument("--tasks", default=None, help="comma-separated subset of tasks")
   parser.add_argument("--algos", default=None, help="comma-separated subset of algorithms")
   parser.add_argument("--checkpoint-every", type=float, default=300.0, help="seconds between checkpoints")
+  parser.add_argument("--share-programs", action="store_true",
+                      help="run algorithms that train the same critic as members of one program per task "
+                           "(as the file's share_programs = true; pays on a GPU)")
   parser.add_argument("--no-progress", action="store_true")
 
 
 def run(ns) -> int:
   overrides = {"out": ns.out, "seeds": ns.seeds, "steps": ns.steps,
+               "share_programs": True if ns.share_programs else None,
                "tasks": ns.tasks.split(",") if ns.tasks else None,
                "algos": ns.algos.split(",") if ns.algos else None}
   try:
