@@ -10,7 +10,8 @@
 # One process per group, all at once; results are those of `mqes-jax sweep`. Seen on an H100
 # (2026-12-14): ant-like tasks are latency-bound (seeds nearly free, hence the shared programs);
 # humanoid-like tasks kept the card at 100% with 4 processes and ran far slower than 1 process.
-# Runs write under /tmp (checkpoints hold the replay buffer, far too big to return); the small
+# Runs write under /tmp (checkpoints hold the replay buffer, far too big to return, so only the
+# final one is written); the small
 # files (config.json, metrics.csv, summary.json) and each run's log are copied to $OUT/table3.
 set -u
 start=$(date +%s)
@@ -28,7 +29,8 @@ for t in ${tasks//,/ }; do
     (
       s=$(date +%s)
       timeout --signal=TERM "$left" python3 -m mqes_jax.cli sweep experiments/table3.toml --tasks "$t" \
-        --algos "$a" --share-programs --seeds "$seeds" --out "$work" --no-progress > "$logs/$t-${a//,/+}.log" 2>&1
+        --algos "$a" --share-programs --seeds "$seeds" --out "$work" --no-progress \
+        --checkpoint-every 1e9 > "$logs/$t-${a//,/+}.log" 2>&1
       echo "$t $a rc=$? wall_s=$(( $(date +%s) - s ))" | tee -a "$logs/walls.txt"
     ) &
   done

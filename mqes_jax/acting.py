@@ -109,22 +109,40 @@ def acting_params_from_state(config, obs_size: int, action_size: int, actor, cri
       exploration=_static_settings(config.exploration))
 
 
-def load_params(run_dir, seed: int | None = None) -> ActingParams:
-  """``ActingParams`` of one seed of a finished (or checkpointed) run; default: its first seed."""
+def load_params(run_dir, seed: int | None = None, point: dict | None = None) -> ActingParams:
+  """``ActingParams`` of one member of a finished (or checkpointed) run; default: its first seed.
+
+  point: for a run with a grid, the grid point of the member (e.g. ``{"algo": "mqes_q"}`` or
+  ``{"exploration_ratio": 0.4}``); the returned params carry that member's algorithm and settings.
+  """
   from mqes_jax import checkpoint
   from mqes_jax.config import TrainConfig
+  from mqes_jax.runner import GRID_ALGO, behaviour_algos, grid_members, member_inputs, traced_field_names
   from mqes_jax.train import make_trainer
 
   run_dir = Path(run_dir)
-  config = TrainConfig.from_dict(json.loads((run_dir / "config.json").read_text()))
-  seed_ids = [config.seed + i for i in range(config.seeds)]
+  record = json.loads((run_dir / "config.json").read_text())
+  config, grid = TrainConfig.from_dict(record), record.get("grid") or None
+  members = grid_members(config, grid)
+  seed_ids = list(dict.fromkeys(m["seed"] for m in members))
   seed = seed_ids[0] if seed is None else seed
   if seed not in seed_ids:
     raise ValueError(f"seed {seed} is not in run {run_dir} (its seeds: {seed_ids})")
-  trainer = make_trainer(config)
-  like = jax.eval_shape(jax.vmap(trainer.init), jax.random.split(jax.random.key(0), config.seeds))
+  points = [dict(p) for p in grid or [{}]]
+  if point is None and len(points) > 1:
+    raise ValueError(f"run {run_dir} has a grid: give point= one of {points}")
+  chosen = [i for i, m in enumerate(members)
+            if m["seed"] == seed and all(m.get(k) == v for k, v in (point or {}).items())]
+  if len(chosen) != 1:
+    raise ValueError(f"point {point} does not pick one member of run {run_dir}; its grid points: {points}")
+  member = members[chosen[0]]
+  trainer = make_trainer(config, behaviour_algos=behaviour_algos(config, grid))
+  like = jax.eval_shape(jax.vmap(trainer.init), *member_inputs(config, members))
   params = checkpoint.restore_acting_params(run_dir, checkpoint.acting_params(like))
-  index = seed_ids.index(seed)
-  pick = lambda tree: jax.tree.map(lambda x: jnp.asarray(x[index]), tree)
+  pick = lambda tree: jax.tree.map(lambda x: jnp.asarray(x[chosen[0]]), tree)
+  where = traced_field_names()
+  config = dataclasses.replace(
+      config, algo=member.get(GRID_ALGO, config.algo),
+      exploration=config.exploration.replace(**{k: v for k, v in member.items() if where.get(k) == "exploration"}))
   return acting_params_from_state(config, trainer.task.obs_size, trainer.task.action_size,
                                   pick(params["actor"]), pick(params["critic"]))

@@ -130,6 +130,12 @@ def test_algorithms_as_members_of_one_program_match_their_own_runs(runs, tmp_pat
   assert sorted((c.task, c.algo, c.label) for c in cells) == [
       ("point_mass", a, a) for a in ("dsac", "mqes_g", "mqes_q")]
   assert all(sorted(c.seeds) == [0, 1] and c.complete for c in cells)
+  # acting params of one member: its own algorithm and parameters
+  p = mqes_jax.load_params(tmp_path / "merged", seed=1, point={"algo": "mqes_q"})
+  assert p.algo == "mqes_q"
+  jax.tree.map(lambda a, b: np.testing.assert_array_equal(a, b[5]), p.actor, merged["states"].actor_params)
+  with pytest.raises(ValueError, match="has a grid: give point="):
+    mqes_jax.load_params(tmp_path / "merged")
 
 
 def test_algorithms_with_other_critics_cannot_share_a_program():
