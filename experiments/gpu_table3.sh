@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Table 3 cells on one GPU (device tool), one process per (task, algo), all at once.
+# Table 3 cells on one GPU (device tool): per task, one process per group of algorithms, all at once.
 #
 #   bash experiments/gpu_table3.sh TASKS ["GROUP GROUP ..."]   (TASKS comma separated; each GROUP is a
 #        comma-separated list of algorithms run as one program with --share-programs; default
@@ -7,12 +7,12 @@
 #   env: SEEDS (5), DEADLINE_S (540: every run is stopped this many seconds after the start, so its
 #        finished epochs come back within the device's 600 s per call), XLA_FLAGS (passed through)
 #
-# One process per group, all at once; results are those of `mqes-jax sweep`. Seen on an H100
+# Results are those of `mqes-jax sweep`. Seen on an H100
 # (2026-12-14): ant-like tasks are latency-bound (seeds nearly free, hence the shared programs);
 # humanoid-like tasks kept the card at 100% with 4 processes and ran far slower than 1 process.
 # Runs write under /tmp (checkpoints hold the replay buffer, far too big to return, so only the
-# final one is written); the small
-# files (config.json, metrics.csv, summary.json) and each run's log are copied to $OUT/table3.
+# final one is written); the small files (config.json, metrics.csv, summary.json) and each run's
+# log are copied to $OUT/table3.
 set -u
 start=$(date +%s)
 source benchmarks/device_setup.sh || exit 1

@@ -136,7 +136,7 @@ def load_params(run_dir, seed: int | None = None, point: dict | None = None) -> 
   if len(chosen) != 1:
     raise ValueError(f"point {point} does not pick one member of run {run_dir}; its grid points: {points}")
   member = members[chosen[0]]
-  trainer = make_trainer(config, behaviour_algos=behaviour_algos(config, grid))
+  trainer = make_trainer(config, behaviour_algos=behaviour_algos(grid))
   like = jax.eval_shape(jax.vmap(trainer.init), *member_inputs(config, members))
   params = checkpoint.restore_acting_params(run_dir, checkpoint.acting_params(like))
   pick = lambda tree: jax.tree.map(lambda x: jnp.asarray(x[chosen[0]]), tree)

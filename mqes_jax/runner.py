@@ -58,12 +58,13 @@ def traced_field_names() -> dict[str, str]:
 GRID_ALGO = "algo"
 
 
-def behaviour_algos(config: TrainConfig, grid: Sequence[dict] | None = None) -> tuple[str, ...] | None:
-  """The algorithms a grid's "algo" entries name, in first-seen order (None: the grid has none)."""
-  names = [p[GRID_ALGO] for p in grid or [] if GRID_ALGO in p]
+def behaviour_algos(points: Sequence[dict] | None) -> tuple[str, ...] | None:
+  """The algorithms that grid points (or members) name under "algo", in first-seen order (None:
+  they name none)."""
+  names = [p[GRID_ALGO] for p in points or [] if GRID_ALGO in p]
   if not names:
     return None
-  if len(names) != len(grid):
+  if len(names) != len(points):
     raise ValueError(f"grid field {GRID_ALGO!r} must be set in every grid point or in none")
   return tuple(dict.fromkeys(names))
 
@@ -78,7 +79,7 @@ def grid_members(config: TrainConfig, grid: Sequence[dict] | None = None) -> lis
       if name not in valid and name != GRID_ALGO:
         raise ValueError(f"grid field {name!r} is not a traced hyperparameter; valid: "
                          f"{', '.join([*valid, GRID_ALGO])}")
-  names = behaviour_algos(config, grid)
+  names = behaviour_algos(grid)
   if names:
     check_behaviour_algos(config.algo, names)
   return [{"seed": config.seed + i, **point} for point in (grid or [{}]) for i in range(config.seeds)]
@@ -95,7 +96,7 @@ def member_inputs(config: TrainConfig, members: Sequence[dict]):
   keys = jnp.stack([jax.random.key(m["seed"]) for m in members])
   learning = stack([settings(m, "learning", config.learning) for m in members])
   exploration = stack([settings(m, "exploration", config.exploration) for m in members])
-  names = list(dict.fromkeys(m[GRID_ALGO] for m in members if GRID_ALGO in m)) or [config.algo]
+  names = behaviour_algos(members) or (config.algo,)  # the order make_trainer's behaviour_algos get
   index = jnp.asarray([names.index(m.get(GRID_ALGO, config.algo)) for m in members], jnp.int32)
   return keys, learning, exploration, index
 
@@ -253,7 +254,7 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
     return {"summary": json.loads((out / "summary.json").read_text()), "states": None,
             "rows": _read_rows(out / "metrics.csv", config.num_epochs), "trainer": None, "skipped": True}
 
-  trainer = make_trainer(config, behaviour_algos=behaviour_algos(config, grid))
+  trainer = make_trainer(config, behaviour_algos=behaviour_algos(grid))
   n = len(members)
   item_bytes = replay_buffer.bytes_per_item(trainer.transition_spec)
   log(f"replay buffer: {n} members (seeds x grid) x {config.capacity:,} transitions x {item_bytes} B = "

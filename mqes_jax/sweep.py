@@ -27,8 +27,8 @@ File format (TOML)::
 
     share_programs = true       # optional: per task, algorithms that train the same critic
                                 # (e.g. dsac, mqes_g, mqes_q) run as members of one program, in
-                                # OUT/<task>/dsac+mqes_g+mqes_q; worth it on a GPU, where a step
-                                # is latency-bound, not on a CPU (members cost compute there)
+                                # OUT/<task>/dsac+mqes_g+mqes_q: one compile instead of three and
+                                # more env steps/s in aggregate (see the README's measurement)
 """
 
 from __future__ import annotations
@@ -99,14 +99,14 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
       raise ValueError(f"{path}: grid.{k} must be a non-empty list, got {v!r}")
   grid = tuple(dict(zip(grid_spec, values)) for values in itertools.product(*grid_spec.values())) if grid_spec else ()
 
-  if grid and "algo" in grid_spec:
+  if "algo" in grid_spec:
     raise ValueError(f"{path}: grid.algo is not allowed; list algorithms in 'algos' (and set share_programs)")
   share = spec.get("share_programs", False)
   if not isinstance(share, bool):
     raise ValueError(f"{path}: share_programs must be true or false, got {share!r}")
   groups = _program_groups(algos) if share else [[a] for a in algos]
 
-  def algo_settings(task, group):
+  def algo_settings(group):
     settings = [spec.get("algo", {}).get(a, {}) for a in group]
     if any(s != settings[0] for s in settings):
       raise ValueError(f"{path}: algorithms {group} share a program (share_programs) but their [algo.*] settings "
@@ -115,7 +115,7 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
 
   cells = []
   for task, group in itertools.product(tasks, groups):
-    flat = {**spec.get("config", {}), **spec.get("task", {}).get(task, {}), **algo_settings(task, group),
+    flat = {**spec.get("config", {}), **spec.get("task", {}).get(task, {}), **algo_settings(group),
             **{k: v for k, v in overrides.items() if v is not None}}
     flat |= {"task": task, "algo": group[0], "seeds": spec.get("seeds", 5), "seed": spec.get("seed", 0)}
     if "steps" in overrides and overrides["steps"] is not None:
@@ -182,7 +182,7 @@ def add_arguments(parser) -> None:
   parser.add_argument("--checkpoint-every", type=float, default=300.0, help="seconds between checkpoints")
   parser.add_argument("--share-programs", action="store_true",
                       help="run algorithms that train the same critic as members of one program per task "
-                           "(as the file's share_programs = true; pays on a GPU)")
+                           "(as the file's share_programs = true)")
   parser.add_argument("--no-progress", action="store_true")
 
 
