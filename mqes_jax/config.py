@@ -70,6 +70,8 @@ class TrainConfig:
   """Deterministic evaluation episodes per evaluation."""
   eval_every: int = 1
   """Evaluate every this many epochs."""
+  overlap_evaluation: bool = False
+  """Step each epoch's evaluation episodes alongside the next epoch's training steps (one env call per step for both) instead of in a loop of their own: the same evaluations (same policy, same keys) and the same training, in about half the sequential steps. Worth it where a step is latency-bound (a GPU); needs episode_length <= steps_per_epoch."""
   epochs_per_chunk: int = 10
   """Epochs per compiled host call (metrics are written after each); rounded down to a divisor of the epoch count."""
   learning: LearningHyperparams = LearningHyperparams()
@@ -119,6 +121,12 @@ class TrainConfig:
       raise ValueError(
           f"steps must be a multiple of steps_per_epoch ({self.steps_per_epoch}), got {self.steps}; "
           f"e.g. {max(1, round(self.steps / self.steps_per_epoch)) * self.steps_per_epoch}")
+    if not isinstance(self.overlap_evaluation, bool):
+      raise ValueError(f"overlap_evaluation must be true or false, got {self.overlap_evaluation!r}")
+    if self.overlap_evaluation and self.episode_length > self.steps_per_epoch:
+      raise ValueError(
+          f"overlap_evaluation needs episode_length <= steps_per_epoch (an evaluation must fit in one epoch), "
+          f"got episode_length={self.episode_length}, steps_per_epoch={self.steps_per_epoch}")
     if self.warmup_steps is not None and not 0 <= self.warmup_steps <= self.steps:
       raise ValueError(f"warmup_steps must be in [0, steps={self.steps}], got {self.warmup_steps}")
     if self.buffer_capacity is not None and self.buffer_capacity < 1:

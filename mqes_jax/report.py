@@ -46,7 +46,7 @@ DEFAULT_BOOTSTRAP = 2000
 DEFAULT_SEED = 0
 IQM_METHODS = ("trim", "fractional")
 
-IGNORED_CONFIG_FIELDS = frozenset({"seed", "seeds", "epochs_per_chunk", "out", "out_dir"})
+IGNORED_CONFIG_FIELDS = frozenset({"seed", "seeds", "epochs_per_chunk", "overlap_evaluation", "out", "out_dir"})
 """Config fields that never distinguish cells: runs differing only in these are merged (seeds pooled)."""
 
 ALGO_ORDER = ("sac", "dsac", "oac", "doac", "mqes_g", "mqes_q")

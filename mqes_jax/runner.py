@@ -105,10 +105,9 @@ def make_chunk_fn(trainer: Trainer, chunk_epochs: int):
   """``chunk(states, first_epoch) -> (states, metrics[chunk_epochs, seeds])``, jitted, states donated."""
 
   def chunk(states, first_epoch):
-    def one_epoch(states, epoch_index):
-      return jax.vmap(trainer.run_epoch, in_axes=(0, None))(states, epoch_index)
-
-    return jax.lax.scan(one_epoch, states, first_epoch + jnp.arange(chunk_epochs, dtype=jnp.int32))
+    epochs = first_epoch + jnp.arange(chunk_epochs, dtype=jnp.int32)
+    states, metrics = jax.vmap(trainer.run_epochs, in_axes=(0, None))(states, epochs)
+    return states, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), metrics)  # [epochs, seeds]
 
   return jax.jit(chunk, donate_argnums=0)
 

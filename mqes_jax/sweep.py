@@ -183,7 +183,25 @@ def add_arguments(parser) -> None:
   parser.add_argument("--share-programs", action="store_true",
                       help="run algorithms that train the same critic as members of one program per task "
                            "(as the file's share_programs = true)")
+  parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", dest="settings",
+                      help="a `mqes-jax train` setting for every cell, over the file's (TOML value, repeatable), "
+                           "e.g. --set overlap_evaluation=true")
   parser.add_argument("--no-progress", action="store_true")
+
+
+def parse_settings(items) -> dict[str, Any]:
+  """``["beta=2.0", "overlap_evaluation=true"]`` -> ``{"beta": 2.0, "overlap_evaluation": True}`` (TOML values)."""
+  out = {}
+  for item in items:
+    name, sep, value = item.partition("=")
+    try:
+      if not sep or not name.strip():
+        raise ValueError
+      out[name.strip()] = tomllib.loads(f"v = {value.strip()}")["v"]
+    except (ValueError, tomllib.TOMLDecodeError):
+      raise ValueError(f"--set expects NAME=VALUE with a TOML value (e.g. beta=2.0, overlap_evaluation=true), "
+                       f"got {item!r}") from None
+  return out
 
 
 def run(ns) -> int:
@@ -192,6 +210,7 @@ def run(ns) -> int:
                "tasks": ns.tasks.split(",") if ns.tasks else None,
                "algos": ns.algos.split(",") if ns.algos else None}
   try:
+    overrides |= parse_settings(ns.settings)
     sweep = load_sweep(ns.file, overrides)
   except ValueError as e:
     print(f"mqes-jax sweep: error: {e}", file=sys.stderr)

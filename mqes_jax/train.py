@@ -51,6 +51,22 @@ class SeedState:
   """Index into ``Trainer.behaviour_algos``: the algorithm whose behaviour policy this member uses."""
 
 
+class EvaluationEpisodes(NamedTuple):
+  """Deterministic evaluation episodes in progress (batched over eval_episodes)."""
+
+  env_state: Any
+  alive: jax.Array
+  total: jax.Array
+
+
+class PendingEvaluation(NamedTuple):
+  """An evaluation to run: the policy after an epoch, its key, and whether the schedule wants it."""
+
+  actor_params: Any
+  key: jax.Array
+  due: jax.Array
+
+
 class Trainer(NamedTuple):
   config: TrainConfig
   task: Task
@@ -59,6 +75,9 @@ class Trainer(NamedTuple):
   """``init(key, learning=None, exploration=None, behaviour_index=0) -> SeedState``"""
   run_epoch: Callable
   """``run_epoch(state, epoch_index) -> (state, metrics)``; epoch_index is a shared int32."""
+  run_epochs: Callable
+  """``run_epochs(state, epoch_indices) -> (state, metrics[E])``: consecutive epochs as one scan (the
+  runner's chunk; with ``overlap_evaluation`` it differs from scanning ``run_epoch``, see there)."""
   train: Callable
   """``train(key) -> (state, metrics stacked over epochs)``"""
   evaluate: Callable
@@ -103,6 +122,12 @@ def _union_diagnostics(policies, *args):
         raise ValueError(f"diagnostic {k!r} differs between behaviour policies: {union[k]} vs {v}")
       union.setdefault(k, v)
   return union
+
+
+def _with_eval_return(metrics, eval_return):
+  """The epoch's metrics in their column order: training metrics, eval_return, env_steps."""
+  out = {k: v for k, v in metrics.items() if k != "env_steps"}
+  return {**out, "eval_return": eval_return, "env_steps": metrics["env_steps"]}
 
 
 def check_behaviour_algos(algo: str, behaviour_algos) -> tuple[str, ...]:
@@ -255,20 +280,29 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
     step_metrics = dict(done=info.done, episode_return=info.episode_return, **update_metrics, **diagnostics)
     return state, step_metrics
 
-  def run_epoch(state: SeedState, epoch_index):
+  def epoch(state: SeedState, epoch_index, pending: PendingEvaluation | None):
+    """One epoch of training steps; if ``pending`` is given, its evaluation episodes are stepped in
+    the same loop iterations (one env call per step for both). Returns the state, the epoch's
+    training metrics, this epoch's own evaluation (to run, or to pass on) and ``pending``'s result."""
     learn = epoch_index >= config.warmup_epochs
     key, k_resets = jax.random.split(state.key)
     # The initial states of this epoch's resets, drawn in one batched call rather than one per step
     # (on a GPU a reset costs as much latency as a step). At most one episode ends per step, so the
     # k-th reset of the epoch takes row k: every reset is still a fresh, independent draw.
     resets = jax.vmap(task.reset)(jax.random.split(k_resets, config.steps_per_epoch))
+    episodes_in_flight = None if pending is None else eval_begin(pending.key)
 
-    def step(carry, _):
-      s, used = carry
+    def step(carry, t):
+      s, used, ev = carry
       s, m = env_step(s, learn, jax.tree.map(lambda x: x[used], resets))
-      return (s, used + m["done"].astype(jnp.int32)), m
+      if pending is not None:  # eval episodes last episode_length <= steps_per_epoch steps
+        ev = jax.lax.cond(pending.due & (t < config.episode_length),
+                          lambda e: eval_step(pending.actor_params, e), lambda e: e, ev)
+      return (s, used + m["done"].astype(jnp.int32), ev), m
 
-    (state, _), m = jax.lax.scan(step, (state.replace(key=key), jnp.int32(0)), None, config.steps_per_epoch)
+    (state, _, episodes_in_flight), m = jax.lax.scan(
+        step, (state.replace(key=key), jnp.int32(0), episodes_in_flight),
+        jnp.arange(config.steps_per_epoch, dtype=jnp.int32))
     done = m.pop("done")
     returns = m.pop("episode_return")
     episodes = jnp.sum(done)
@@ -276,36 +310,62 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
     # Mean return of the training episodes that ended in this epoch (NaN if none did).
     metrics["train_return"] = jnp.where(episodes > 0, jnp.sum(done * returns) / jnp.maximum(episodes, 1), jnp.nan)
     metrics["train_episodes"] = episodes.astype(jnp.int32)
+    metrics["env_steps"] = state.env_steps
     key, k_eval = jax.random.split(state.key)
     state = state.replace(key=key)
-    do_eval = (epoch_index + 1) % config.eval_every == 0
-    metrics["eval_return"] = jax.lax.cond(
-        do_eval, lambda: evaluate(state.actor_params, k_eval), lambda: jnp.full((), jnp.nan))
-    metrics["env_steps"] = state.env_steps
-    return state, metrics
+    own = PendingEvaluation(state.actor_params, k_eval, (epoch_index + 1) % config.eval_every == 0)
+    pending_result = None
+    if pending is not None:
+      pending_result = jnp.where(pending.due, eval_result(episodes_in_flight), jnp.nan)
+    return state, metrics, own, pending_result
+
+  def run_pending(pending: PendingEvaluation):
+    return jax.lax.cond(pending.due, lambda: evaluate(pending.actor_params, pending.key), lambda: jnp.full((), jnp.nan))
+
+  def run_epoch(state: SeedState, epoch_index):
+    state, metrics, own, _ = epoch(state, epoch_index, None)
+    return state, _with_eval_return(metrics, run_pending(own))
+
+  def run_epochs(state: SeedState, epoch_indices):
+    """``run_epoch`` over ``epoch_indices`` (shared int32[E]), as one scan. With
+    ``config.overlap_evaluation`` each epoch's evaluation is stepped during the next epoch's training
+    steps (the last one's after the loop): the same evaluations, same keys and same training."""
+    if not config.overlap_evaluation:
+      return jax.lax.scan(run_epoch, state, epoch_indices)
+
+    def body(carry, epoch_index):
+      state, pending = carry
+      state, metrics, own, pending_result = epoch(state, epoch_index, pending)
+      return (state, own), (metrics, pending_result)
+
+    nothing_due = PendingEvaluation(state.actor_params, state.key, jnp.zeros((), bool))
+    (state, last), (metrics, pending_results) = jax.lax.scan(body, (state, nothing_due), epoch_indices)
+    # pending_results[e] is epoch e-1's evaluation; the last epoch's runs here.
+    return state, _with_eval_return(metrics, jnp.concatenate([pending_results[1:], run_pending(last)[None]]))
+
+  def eval_begin(key) -> EvaluationEpisodes:
+    states = jax.vmap(task.env.reset)(jax.random.split(key, config.eval_episodes))
+    return EvaluationEpisodes(states, jnp.ones(config.eval_episodes), jnp.zeros(config.eval_episodes))
+
+  def eval_step(actor_params, episodes: EvaluationEpisodes) -> EvaluationEpisodes:
+    mu, _ = nets.actor_apply(actor_params, episodes.env_state.obs)
+    env_state = jax.vmap(task.env.step)(episodes.env_state, jnp.tanh(mu))
+    total = episodes.total + episodes.alive * env_state.reward
+    return EvaluationEpisodes(env_state, episodes.alive * (1.0 - env_state.done), total)
+
+  def eval_result(episodes: EvaluationEpisodes):
+    return jnp.mean(episodes.total)
 
   def evaluate(actor_params, key):
     """Mean undiscounted return of eval_episodes deterministic episodes (tanh of the mean action)."""
-    env = task.env
-    states = jax.vmap(env.reset)(jax.random.split(key, config.eval_episodes))
-
-    def step(carry, _):
-      env_state, alive, total = carry
-      mu, _ = nets.actor_apply(actor_params, env_state.obs)
-      env_state = jax.vmap(env.step)(env_state, jnp.tanh(mu))
-      total = total + alive * env_state.reward
-      alive = alive * (1.0 - env_state.done)
-      return (env_state, alive, total), None
-
-    carry = (states, jnp.ones(config.eval_episodes), jnp.zeros(config.eval_episodes))
-    (_, _, total), _ = jax.lax.scan(step, carry, None, config.episode_length)
-    return jnp.mean(total)
+    episodes, _ = jax.lax.scan(lambda e, _: (eval_step(actor_params, e), None), eval_begin(key), None,
+                               config.episode_length)
+    return eval_result(episodes)
 
   def train(key):
-    state = init(key)
-    return jax.lax.scan(run_epoch, state, jnp.arange(config.num_epochs, dtype=jnp.int32))
+    return run_epochs(init(key), jnp.arange(config.num_epochs, dtype=jnp.int32))
 
-  return Trainer(config=config, task=task, networks=nets, init=init, run_epoch=run_epoch, train=train, update=update,
+  return Trainer(config=config, task=task, networks=nets, init=init, run_epoch=run_epoch, run_epochs=run_epochs, train=train, update=update,
                  evaluate=evaluate, transition_spec=transition_spec, behaviour_algos=behaviour_algos)
 
 

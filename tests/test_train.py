@@ -71,7 +71,7 @@ def test_chunk_is_traced_once():
   cfg = dataclasses.replace(SMALL, seeds=2)
   trainer = make_trainer(cfg)
   traces = []
-  counted = trainer._replace(run_epoch=lambda s, e: (traces.append(1), trainer.run_epoch(s, e))[1])
+  counted = trainer._replace(run_epochs=lambda s, e: (traces.append(1), trainer.run_epochs(s, e))[1])
   chunk = make_chunk_fn(counted, cfg.chunk_epochs)
   states = jax.jit(jax.vmap(trainer.init))(seed_keys(cfg))
   for first in range(0, cfg.num_epochs, cfg.chunk_epochs):
@@ -126,3 +126,20 @@ def test_resets_of_an_epoch_are_distinct_fresh_draws():
   via_key = trainer.task.step(s0, a, jax.random.key(4))
   via_fresh = trainer.task.step_to(s0, a, trainer.task.reset(jax.random.key(4)))
   jax.tree.map(np.testing.assert_array_equal, via_key, via_fresh)
+
+
+def test_overlapped_evaluation_equals_the_separate_loop(vmapped_run, tmp_path):
+  # The same run with each epoch's evaluation stepped during the next epoch's training steps (and
+  # the chunk's last one after it): same training, same evaluations, epoch for epoch.
+  overlapped = train_run(dataclasses.replace(SMALL, overlap_evaluation=True), tmp_path, progress=False)
+  assert len(overlapped["rows"]) == len(vmapped_run["rows"]) == SMALL.num_epochs * SMALL.seeds
+  for a, b in zip(vmapped_run["rows"], overlapped["rows"]):
+    assert (a["seed"], a["epoch"], a["env_steps"]) == (b["seed"], b["epoch"], b["env_steps"])
+    for k in ("critic_loss", "actor_loss", "train_return", "eval_return"):
+      np.testing.assert_allclose(b[k], a[k], rtol=1e-5, atol=1e-6, err_msg=f"{k} at epoch {a['epoch']}")
+  assert all(np.isfinite(r["eval_return"]) for r in overlapped["rows"])
+
+
+def test_overlapped_evaluation_needs_episodes_within_an_epoch():
+  with pytest.raises(ValueError, match="episode_length <= steps_per_epoch.*episode_length=200"):
+    dataclasses.replace(SMALL, overlap_evaluation=True, episode_length=200).validate()
