@@ -5,20 +5,24 @@
 #        comma-separated list of algorithms run as one program with --share-programs; default
 #        "sac dsac,mqes_g,mqes_q": two programs per task, the second holding 3 algorithms x 5 seeds)
 #   env: SEEDS (5), DEADLINE_S (540: every run is stopped this many seconds after the start, so its
-#        finished epochs come back within the device's 600 s per call), XLA_FLAGS (passed through)
+#        finished epochs come back within the device's 600 s per call), XLA_FLAGS (passed through),
+#        SETTINGS ("--set overlap_evaluation=true": evaluation stepped alongside training, the same
+#        numbers in about half the sequential steps), CHECKPOINT_S (120)
 #
 # Results are those of `mqes-jax sweep`. Seen on an H100
 # (2026-12-14): ant-like tasks are latency-bound (seeds nearly free, hence the shared programs);
 # humanoid-like tasks kept the card at 100% with 4 processes and ran far slower than 1 process.
-# Runs write under /tmp (checkpoints hold the replay buffer, far too big to return, so only the
-# final one is written); the small files (config.json, metrics.csv, summary.json) and each run's
-# log are copied to $OUT/table3.
+# Runs write under .table3_work/ (git-ignored: checkpoints hold the replay buffer, far too big to
+# return). A warm device keeps that folder between calls, so a call made within its idle window
+# resumes the cells from their last checkpoint; a fresh machine starts them again. The small files
+# (config.json, metrics.csv, summary.json) and each run's log are copied to $OUT/table3.
 set -u
 start=$(date +%s)
 source benchmarks/device_setup.sh || exit 1
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 tasks=$1; groups=${2:-"sac dsac,mqes_g,mqes_q"}; seeds=${SEEDS:-5}; deadline=${DEADLINE_S:-540}
-work=/tmp/table3; logs=$OUT/table3/logs; mkdir -p "$work" "$logs"
+settings=${SETTINGS:-"--set overlap_evaluation=true"}; checkpoint_s=${CHECKPOINT_S:-120}
+work=$PWD/.table3_work; logs=$OUT/table3/logs; mkdir -p "$work" "$logs"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$logs/card.txt"
 echo "XLA_FLAGS=${XLA_FLAGS:-}" >> "$logs/card.txt"
 nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 15 > "$logs/gpu_util.csv" 2>&1 &
@@ -29,8 +33,8 @@ for t in ${tasks//,/ }; do
     (
       s=$(date +%s)
       timeout --signal=TERM "$left" python3 -m mqes_jax.cli sweep experiments/table3.toml --tasks "$t" \
-        --algos "$a" --share-programs --seeds "$seeds" --out "$work" --no-progress \
-        --checkpoint-every 1e9 > "$logs/$t-${a//,/+}.log" 2>&1
+        --algos "$a" --share-programs --seeds "$seeds" --out "$work" --no-progress $settings \
+        --checkpoint-every "$checkpoint_s" >> "$logs/$t-${a//,/+}.log" 2>&1
       echo "$t $a rc=$? wall_s=$(( $(date +%s) - s ))" | tee -a "$logs/walls.txt"
     ) &
   done

@@ -155,3 +155,20 @@ def test_sweep_killed_midway_then_rerun_completes_every_cell_once(tmp_path):
     assert sorted(keys) == sorted({(str(s), str(e)) for s in (0, 1) for e in range(1, 16)})  # each exactly once
   assert (out / "report" / "results.md").exists() and (out / "report" / "point_mass.png").exists()
   assert not list(out.rglob("*.tmp*"))  # no half-written file left behind
+
+
+def test_set_overrides_every_cell_with_typed_values(tmp_path):
+  from mqes_jax.sweep import parse_settings
+
+  settings = parse_settings(["overlap_evaluation=true", "beta = 2.0", "eval_every=5"])
+  assert settings == {"overlap_evaluation": True, "beta": 2.0, "eval_every": 5}
+  f = tmp_path / "s.toml"
+  f.write_text('tasks = ["point_mass"]\nalgos = ["sac", "dsac"]\n[config]\neval_every = 2\n')
+  cells = load_sweep(f, settings).cells
+  assert all(c.config.overlap_evaluation and c.config.eval_every == 5 and c.config.exploration.beta == 2.0
+             for c in cells)
+  for bad in ("overlap_evaluation", "=3", "beta=two"):
+    with pytest.raises(ValueError, match="NAME=VALUE"):
+      parse_settings([bad])
+  with pytest.raises(ValueError, match="unknown setting.*'betta'"):
+    load_sweep(f, parse_settings(["betta=1.0"]))
