@@ -24,6 +24,7 @@ from mqes_jax.algorithms import ALGORITHMS, get_algorithm
 from mqes_jax.behaviour import make_behaviour_policy
 from mqes_jax.config import TrainConfig
 from mqes_jax.envs import EpisodeState, Task, Transition, make_task
+from mqes_jax.envs.time_limit import canonical
 from mqes_jax.networks import Networks, make_networks, sample_tanh_gaussian, squashed_sample
 
 
@@ -237,9 +238,11 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
     return state, metrics
 
   # -- one environment step (+ one gradient step when learning) -------------------------------------
-  def env_step(state: SeedState, learn, fresh):
+  def env_step(state: SeedState, learn, fresh, evaluation=None):
     """One environment step (resetting to ``fresh`` if the episode ends), then one gradient step if
-    ``learn`` (an unbatched bool: a real branch)."""
+    ``learn`` (an unbatched bool: a real branch). ``evaluation``: ``(actor_params, episodes, active)``
+    evaluation episodes stepped in the same batched environment call (latency: one call, not two);
+    returns them advanced as a third output."""
     key, k_act, k_update = jax.random.split(state.key, 3)
     obs = state.env.obs
 
@@ -265,7 +268,15 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
       return squashed_sample(*nets.actor_apply(state.actor_params, obs), k_act), _nan_like(diagnostics)
 
     action, diagnostics = jax.lax.cond(learn, explore, warm_up, None)
-    env, transition, info = task.step_to(state.env, action, fresh)
+    if evaluation is None:
+      env, transition, info = task.step_to(state.env, action, fresh)
+    else:
+      eval_params, episodes, active = evaluation
+      both = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), state.env.env_state, episodes.env_state)
+      actions = jnp.concatenate([action[None], eval_action(eval_params, episodes)])
+      stepped = jax.vmap(task.env.step)(both, actions)
+      env, transition, info = task.advance(state.env, action, jax.tree.map(lambda x: x[0], stepped), fresh)
+      episodes = eval_record(episodes, jax.tree.map(lambda x: x[1:], stepped), active)
     state = state.replace(env=env, key=key, env_steps=state.env_steps + 1,
                           buffer=replay_buffer.add(state.buffer, transition))
 
@@ -278,7 +289,9 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
 
     state, update_metrics = jax.lax.cond(learn, learn_step, skip_step, state)
     step_metrics = dict(done=info.done, episode_return=info.episode_return, **update_metrics, **diagnostics)
-    return state, step_metrics
+    if evaluation is None:
+      return state, step_metrics
+    return state, step_metrics, episodes
 
   def epoch(state: SeedState, epoch_index, pending: PendingEvaluation | None):
     """One epoch of training steps; if ``pending`` is given, its evaluation episodes are stepped in
@@ -294,10 +307,11 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
 
     def step(carry, t):
       s, used, ev = carry
-      s, m = env_step(s, learn, jax.tree.map(lambda x: x[used], resets))
-      if pending is not None:  # eval episodes last episode_length <= steps_per_epoch steps
-        ev = jax.lax.cond(pending.due & (t < config.episode_length),
-                          lambda e: eval_step(pending.actor_params, e), lambda e: e, ev)
+      fresh = jax.tree.map(lambda x: x[used], resets)
+      if pending is None:
+        s, m = env_step(s, learn, fresh)
+      else:  # eval episodes last episode_length <= steps_per_epoch steps; later steps are not counted
+        s, m, ev = env_step(s, learn, fresh, (pending.actor_params, ev, pending.due & (t < config.episode_length)))
       return (s, used + m["done"].astype(jnp.int32), ev), m
 
     (state, _, episodes_in_flight), m = jax.lax.scan(
@@ -344,14 +358,23 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
     return state, _with_eval_return(metrics, jnp.concatenate([pending_results[1:], run_pending(last)[None]]))
 
   def eval_begin(key) -> EvaluationEpisodes:
-    states = jax.vmap(task.env.reset)(jax.random.split(key, config.eval_episodes))
+    states = canonical(jax.vmap(task.env.reset)(jax.random.split(key, config.eval_episodes)))
     return EvaluationEpisodes(states, jnp.ones(config.eval_episodes), jnp.zeros(config.eval_episodes))
 
+  def eval_action(actor_params, episodes: EvaluationEpisodes):
+    return jnp.tanh(nets.actor_apply(actor_params, episodes.env_state.obs)[0])
+
+  def eval_record(episodes: EvaluationEpisodes, next_env_state, active=True) -> EvaluationEpisodes:
+    """Adds a step's rewards of the episodes still running (``active``: the step counts at all)."""
+    counted = (episodes.alive > 0) & active
+    next_env_state = canonical(next_env_state)
+    total = episodes.total + jnp.where(counted, next_env_state.reward, 0.0)
+    alive = jnp.where(counted, 1.0 - next_env_state.done, episodes.alive)
+    return EvaluationEpisodes(next_env_state, alive, total)
+
   def eval_step(actor_params, episodes: EvaluationEpisodes) -> EvaluationEpisodes:
-    mu, _ = nets.actor_apply(actor_params, episodes.env_state.obs)
-    env_state = jax.vmap(task.env.step)(episodes.env_state, jnp.tanh(mu))
-    total = episodes.total + episodes.alive * env_state.reward
-    return EvaluationEpisodes(env_state, episodes.alive * (1.0 - env_state.done), total)
+    next_env_state = jax.vmap(task.env.step)(episodes.env_state, eval_action(actor_params, episodes))
+    return eval_record(episodes, next_env_state)
 
   def eval_result(episodes: EvaluationEpisodes):
     return jnp.mean(episodes.total)

@@ -88,7 +88,7 @@ def make_sampler(task: str, episodes: int, policies: int = DEFAULT_POLICIES, epi
   per_policy = episodes // policies
   dense = make_task(base, episode_length)
   env = _progress_as_reward(dense.env, base)
-  reset, step, _ = make_episode_fns(env, episode_length)
+  reset, step = make_episode_fns(env, episode_length)[:2]
   nets = make_networks(dense.obs_size, dense.action_size, HIDDEN_SIZES, 1)
 
   def one_policy(key):

@@ -79,13 +79,15 @@ class Task(NamedTuple):
   """``step(state, action, key) -> (EpisodeState, Transition, StepInfo)``; resets from ``reset(key)``"""
   step_to: Callable
   """``step_to(state, action, fresh) -> (EpisodeState, Transition, StepInfo)``; resets to ``fresh``"""
+  advance: Callable
+  """``advance(state, action, env.step(state.env_state, action), fresh)`` = ``step_to(state, action, fresh)``"""
 
 
 def make_task(name: str, episode_length: int = DEFAULT_EPISODE_LENGTH) -> Task:
   check_task_name(name)
   with quiet_brax_import():
     env = _TASKS[name].build()
-  reset, step, step_to = make_episode_fns(env, episode_length)
+  reset, step, step_to, advance = make_episode_fns(env, episode_length)
   # Shapes by abstract evaluation: Brax's eager ``env.observation_size`` runs a real reset
   # (tens of seconds on CPU for MJX); ``eval_shape`` traces without compiling.
   obs_shape = jax.eval_shape(reset, jax.random.key(0)).obs.shape
@@ -100,6 +102,7 @@ def make_task(name: str, episode_length: int = DEFAULT_EPISODE_LENGTH) -> Task:
       reset=reset,
       step=step,
       step_to=step_to,
+      advance=advance,
   )
 
 

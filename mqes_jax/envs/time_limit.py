@@ -56,7 +56,7 @@ class StepInfo(NamedTuple):
   """Return of the episode that ended at this step (meaningful only where done)."""
 
 
-def _canonical(tree):
+def canonical(tree):
   # Fixed dtypes and no weak types: reset and step outputs must have identical avals, otherwise
   # ``jnp.where`` below or a ``lax.scan`` carry would promote or retrace.
   return jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.result_type(x)), tree)
@@ -70,6 +70,9 @@ class EpisodeFns(NamedTuple):
   step_to: Callable
   """``step_to(state, action, fresh) -> (next_state, transition, info)``; where the episode ended,
   ``next_state`` is ``fresh`` (an ``EpisodeState`` from ``reset``)."""
+  advance: Callable
+  """``advance(state, action, next_env_state, fresh)``: ``step_to`` given the environment's own step
+  ``env.step(state.env_state, action)``, computed by the caller (e.g. batched with other states)."""
 
 
 def make_episode_fns(env, episode_length: int) -> EpisodeFns:
@@ -78,15 +81,15 @@ def make_episode_fns(env, episode_length: int) -> EpisodeFns:
     raise ValueError(f"episode_length must be >= 1, got {episode_length}")
 
   def reset(key: jax.Array) -> EpisodeState:
-    env_state = _canonical(env.reset(key))
+    env_state = canonical(env.reset(key))
     return EpisodeState(
         env_state=env_state,
         steps=jnp.zeros((), jnp.int32),
         episode_return=jnp.zeros((), jnp.float32),
     )
 
-  def step_to(state: EpisodeState, action: jax.Array, fresh: EpisodeState):
-    next_env_state = _canonical(env.step(state.env_state, action))
+  def advance(state: EpisodeState, action: jax.Array, next_env_state, fresh: EpisodeState):
+    next_env_state = canonical(next_env_state)
     steps = state.steps + 1
     reward = next_env_state.reward.astype(jnp.float32)
     terminated = next_env_state.done.astype(jnp.float32)
@@ -111,7 +114,10 @@ def make_episode_fns(env, episode_length: int) -> EpisodeFns:
     next_state = jax.tree.map(lambda a, b: jnp.where(done > 0, a, b), fresh, continued)
     return next_state, transition, info
 
+  def step_to(state: EpisodeState, action: jax.Array, fresh: EpisodeState):
+    return advance(state, action, env.step(state.env_state, action), fresh)
+
   def step(state: EpisodeState, action: jax.Array, key: jax.Array):
     return step_to(state, action, reset(key))
 
-  return EpisodeFns(reset=reset, step=step, step_to=step_to)
+  return EpisodeFns(reset=reset, step=step, step_to=step_to, advance=advance)
