@@ -207,10 +207,12 @@ def _config_matches(out: Path, record: dict) -> bool:
 def _parse_cell(text: str):
   if text == "":
     return float("nan")
-  try:
-    return int(text)
-  except ValueError:
-    return float(text)
+  for kind in (int, float):
+    try:
+      return kind(text)
+    except ValueError:
+      pass
+  return text  # e.g. the "algo" of a shared program's member
 
 
 def _read_rows(path: Path, last_epoch: int) -> list[dict]:

@@ -136,6 +136,12 @@ def test_algorithms_as_members_of_one_program_match_their_own_runs(runs, tmp_pat
   jax.tree.map(lambda a, b: np.testing.assert_array_equal(a, b[5]), p.actor, merged["states"].actor_params)
   with pytest.raises(ValueError, match="has a grid: give point="):
     mqes_jax.load_params(tmp_path / "merged")
+  # in chunks of 2 epochs, interrupted after the first and resumed: the same metrics, bit for bit
+  cfg = dataclasses.replace(BASE, algo="dsac", epochs_per_chunk=2)
+  first = train_run(cfg, tmp_path / "resumed", progress=False, grid=grid, max_chunks=1, checkpoint_every_s=0)
+  assert first["summary"] is None
+  train_run(cfg, tmp_path / "resumed", progress=False, grid=grid)
+  assert (tmp_path / "resumed" / "metrics.csv").read_text() == (tmp_path / "merged" / "metrics.csv").read_text()
 
 
 def test_algorithms_with_other_critics_cannot_share_a_program():
