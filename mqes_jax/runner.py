@@ -106,8 +106,7 @@ def make_chunk_fn(trainer: Trainer, chunk_epochs: int):
 
   def chunk(states, first_epoch):
     epochs = first_epoch + jnp.arange(chunk_epochs, dtype=jnp.int32)
-    states, metrics = jax.vmap(trainer.run_epochs, in_axes=(0, None))(states, epochs)
-    return states, jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), metrics)  # [epochs, seeds]
+    return trainer.run_epochs(states, epochs, batched=True)  # metrics [epochs, seeds]
 
   return jax.jit(chunk, donate_argnums=0)
 

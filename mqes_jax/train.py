@@ -77,8 +77,9 @@ class Trainer(NamedTuple):
   run_epoch: Callable
   """``run_epoch(state, epoch_index) -> (state, metrics)``; epoch_index is a shared int32."""
   run_epochs: Callable
-  """``run_epochs(state, epoch_indices) -> (state, metrics[E])``: consecutive epochs as one scan (the
-  runner's chunk; with ``overlap_evaluation`` it differs from scanning ``run_epoch``, see there)."""
+  """``run_epochs(state, epoch_indices, batched=False) -> (state, metrics[E])``: consecutive epochs as
+  one scan (the runner's chunk, batched over members; with ``overlap_evaluation`` it differs from
+  scanning ``run_epoch``, see there)."""
   train: Callable
   """``train(key) -> (state, metrics stacked over epochs)``"""
   evaluate: Callable
@@ -340,22 +341,28 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
     state, metrics, own, _ = epoch(state, epoch_index, None)
     return state, _with_eval_return(metrics, run_pending(own))
 
-  def run_epochs(state: SeedState, epoch_indices):
+  def run_epochs(states: SeedState, epoch_indices, batched: bool = False):
     """``run_epoch`` over ``epoch_indices`` (shared int32[E]), as one scan. With
     ``config.overlap_evaluation`` each epoch's evaluation is stepped during the next epoch's training
-    steps (the last one's after the loop): the same evaluations, same keys and same training."""
+    steps (the last one's after the loop): the same evaluations, same keys and same training.
+    ``batched``: ``states`` has a leading member axis, vmapped inside the scan over epochs (the
+    runner's chunk; vmapping the whole scan instead measured about 4% slower on a 2-core CPU: sac,
+    1 seed, 5 benchmark runs each)."""
+    lift = (lambda f: jax.vmap(f, in_axes=(0, None))) if batched else (lambda f: f)
+    each = jax.vmap if batched else (lambda f: f)
     if not config.overlap_evaluation:
-      return jax.lax.scan(run_epoch, state, epoch_indices)
+      return jax.lax.scan(lift(run_epoch), states, epoch_indices)
 
     def body(carry, epoch_index):
       state, pending = carry
       state, metrics, own, pending_result = epoch(state, epoch_index, pending)
       return (state, own), (metrics, pending_result)
 
-    nothing_due = PendingEvaluation(state.actor_params, state.key, jnp.zeros((), bool))
-    (state, last), (metrics, pending_results) = jax.lax.scan(body, (state, nothing_due), epoch_indices)
+    nothing_due = each(lambda s: PendingEvaluation(s.actor_params, s.key, jnp.zeros((), bool)))(states)
+    (states, last), (metrics, pending_results) = jax.lax.scan(lift(body), (states, nothing_due), epoch_indices)
     # pending_results[e] is epoch e-1's evaluation; the last epoch's runs here.
-    return state, _with_eval_return(metrics, jnp.concatenate([pending_results[1:], run_pending(last)[None]]))
+    last_result = each(run_pending)(last)
+    return states, _with_eval_return(metrics, jnp.concatenate([pending_results[1:], last_result[None]]))
 
   def eval_begin(key) -> EvaluationEpisodes:
     states = canonical(jax.vmap(task.env.reset)(jax.random.split(key, config.eval_episodes)))

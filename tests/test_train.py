@@ -71,7 +71,7 @@ def test_chunk_is_traced_once():
   cfg = dataclasses.replace(SMALL, seeds=2)
   trainer = make_trainer(cfg)
   traces = []
-  counted = trainer._replace(run_epochs=lambda s, e: (traces.append(1), trainer.run_epochs(s, e))[1])
+  counted = trainer._replace(run_epochs=lambda s, e, **k: (traces.append(1), trainer.run_epochs(s, e, **k))[1])
   chunk = make_chunk_fn(counted, cfg.chunk_epochs)
   states = jax.jit(jax.vmap(trainer.init))(seed_keys(cfg))
   for first in range(0, cfg.num_epochs, cfg.chunk_epochs):
@@ -83,9 +83,13 @@ def test_pure_train_function_vmaps_over_keys():
   cfg = dataclasses.replace(SMALL, steps=300, warmup_steps=100, seeds=2)
   from mqes_jax.train import make_train
 
-  states, metrics = jax.jit(jax.vmap(make_train(cfg)))(jax.random.split(jax.random.key(0), 2))
+  keys = jax.random.split(jax.random.key(0), 2)
+  states, metrics = jax.jit(jax.vmap(make_train(cfg)))(keys)
   assert metrics["eval_return"].shape == (2, cfg.num_epochs)
   np.testing.assert_array_equal(states.env_steps, [300, 300])
+  # the same with the evaluations overlapped (unbatched scan, vmapped outside)
+  _, overlapped = jax.jit(jax.vmap(make_train(dataclasses.replace(cfg, overlap_evaluation=True))))(keys)
+  np.testing.assert_allclose(overlapped["eval_return"], metrics["eval_return"], rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize("argv, message", [
