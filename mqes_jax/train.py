@@ -6,7 +6,10 @@ program; seeds are a ``jax.vmap`` over keys. Algorithms plug in two things: the 
 (scalar or quantile) and the behaviour policy.
 
 Warm-up and evaluation are switched with ``lax.cond`` on the epoch index, which is shared by all
-seeds (unbatched under ``vmap``), so the branch not taken costs nothing.
+seeds (unbatched under ``vmap``), so the branch not taken costs nothing. With
+``overlap_evaluation`` an epoch's evaluation episodes are instead stepped during the next epoch's
+training steps, in the same batched environment call (``run_epochs``): half the sequential
+environment calls, which is what a latency-bound GPU step costs.
 """
 
 from __future__ import annotations
