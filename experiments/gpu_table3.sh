@@ -7,7 +7,8 @@
 #   env: SEEDS (5), DEADLINE_S (540: every run is stopped this many seconds after the start, so its
 #        finished epochs come back within the device's 600 s per call), XLA_FLAGS (passed through),
 #        SETTINGS ("--set overlap_evaluation=true": evaluation stepped alongside training, the same
-#        numbers in about half the sequential steps), CHECKPOINT_S (120)
+#        numbers in about half the sequential steps), CHECKPOINT_S (120; each run also stops itself,
+#        checkpointed, 15 s before the deadline after its last chunk that fits)
 #
 # Results are those of `mqes-jax sweep`. Seen on an H100
 # (2026-12-14): ant-like tasks are latency-bound (seeds nearly free, hence the shared programs);
@@ -32,8 +33,11 @@ for t in ${tasks//,/ }; do
   for a in $groups; do
     (
       s=$(date +%s)
+      # --stop-after: the sweep stops itself, checkpointed, after the last chunk that fits; timeout
+      # is the fallback if a chunk overruns.
       timeout --signal=TERM "$left" python3 -m mqes_jax.cli sweep experiments/table3.toml --tasks "$t" \
         --algos "$a" --share-programs --seeds "$seeds" --out "$work" --no-progress $settings \
+        --stop-after $(( left - 15 )) \
         --checkpoint-every "$checkpoint_s" >> "$logs/$t-${a//,/+}.log" 2>&1
       echo "$t $a rc=$? wall_s=$(( $(date +%s) - s ))" | tee -a "$logs/walls.txt"
     ) &

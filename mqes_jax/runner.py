@@ -228,7 +228,8 @@ def _read_rows(path: Path, last_epoch: int) -> list[dict]:
 
 def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = True, log=print,
               resume: bool = True, checkpoint_every_s: float | None = 300.0, devices=None,
-              max_chunks: int | None = None, grid: Sequence[dict] | None = None) -> dict[str, Any]:
+              max_chunks: int | None = None, grid: Sequence[dict] | None = None,
+              stop_at: float | None = None) -> dict[str, Any]:
   """Trains ``config.seeds`` seeds of one configuration as one program; writes to ``out_dir``:
   config.json, metrics.csv (rewritten atomically after each chunk), orbax checkpoints, summary.json.
 
@@ -237,6 +238,8 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
   checkpoint_every_s: seconds between checkpoints (None: only at the end; 0: after every chunk).
   devices: the seed axis is sharded over these (default: all visible devices).
   max_chunks: stop after this many chunks (for tests of interruption).
+  stop_at: a wall-clock deadline (``time.time()``): the run stops, checkpointed, after the last
+    chunk that its measured chunk time says will finish before it (resume later continues).
   grid: points of traced hyperparameters (e.g. [{"exploration_ratio": 0.4}, ...]); every point
     x every seed is one member of the same vmapped program. A point may set "algo" to an
     algorithm with config.algo's critic kind: e.g. [{"algo": "dsac"}, {"algo": "mqes_g"},
@@ -289,9 +292,15 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
   bar.start()
   t_run, last_save = time.perf_counter(), time.perf_counter()
   steps_run, chunks_run, epoch = 0, 0, first_epoch
+  chunk_s = 0.0  # the longest chunk so far: the next one is assumed to take as long
   while epoch < config.num_epochs and (max_chunks is None or chunks_run < max_chunks):
+    if stop_at is not None and time.time() + chunk_s > stop_at:
+      log(f"stopping at epoch {epoch}: the next chunk (~{chunk_s:.0f}s) would end past the deadline")
+      break
+    t_chunk = time.perf_counter()
     states, metrics = compiled(states, jnp.int32(epoch))
     metrics = to_host(metrics)
+    chunk_s = max(chunk_s, time.perf_counter() - t_chunk)
     rows.extend(metrics_rows(metrics, members, epoch))
     if jax.process_index() == 0:
       atomic_write_text(out / "metrics.csv", rows_to_csv(rows))
@@ -301,13 +310,16 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
     last_eval = metrics["eval_return"][-1]
     bar.update(epoch * config.steps_per_epoch, float(np.nanmean(last_eval)) if np.isfinite(last_eval).any() else None)
     due = checkpoint_every_s is not None and time.perf_counter() - last_save >= checkpoint_every_s
+    # Under a deadline, also keep the end of warm-up: the first learning chunk, far slower than the
+    # warm-up ones, cannot be predicted from them and may be cut.
+    due = due or (stop_at is not None and epoch - chunk_epochs < config.warmup_epochs <= epoch)
     if epoch >= config.num_epochs or due:
       checkpoint.save(out, epoch, states)
       last_save = time.perf_counter()
   jax.block_until_ready(states)
   run_s = time.perf_counter() - t_run
   bar.close()
-  if epoch < config.num_epochs:  # stopped on purpose (max_chunks): keep the newest state
+  if epoch < config.num_epochs:  # stopped on purpose (max_chunks, stop_at): keep the newest state
     if checkpoint.latest_epoch(out) != epoch:
       checkpoint.save(out, epoch, states)
     return {"summary": None, "states": states, "rows": rows, "trainer": trainer, "skipped": False}

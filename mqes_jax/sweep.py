@@ -143,7 +143,10 @@ def _program_groups(algos: list[str]) -> list[list[str]]:
   return list(groups.values())
 
 
-def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s: float | None = 300.0) -> dict:
+def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s: float | None = 300.0,
+              stop_at: float | None = None) -> dict:
+  """Runs the cells in order (finished ones are skipped, interrupted ones resume). ``stop_at``: a
+  wall-clock deadline (``time.time()``); cells stop checkpointed before it, later cells wait."""
   from mqes_jax.report import report
   from mqes_jax.runner import train_run
 
@@ -153,10 +156,13 @@ def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s
   total = sum(c.config.steps * c.config.seeds * max(1, len(c.grid)) for c in sweep.cells)
   summaries = []
   for i, cell in enumerate(sweep.cells):
+    if stop_at is not None and time.time() >= stop_at:
+      log(f"deadline reached: cells {i + 1}-{len(sweep.cells)} not started")
+      break
     log(f"[{i + 1}/{len(sweep.cells)}] {cell.name}: {cell.config.seeds} seeds x {max(1, len(cell.grid))} grid "
         f"points x {cell.config.steps:,} steps")
     result = train_run(cell.config, sweep.out / cell.task / cell.algo, progress=progress, log=log,
-                       grid=list(cell.grid) or None, checkpoint_every_s=checkpoint_every_s)
+                       grid=list(cell.grid) or None, checkpoint_every_s=checkpoint_every_s, stop_at=stop_at)
     summaries.append(result["summary"])
     steps = cell.config.steps * cell.config.seeds * max(1, len(cell.grid))
     total -= steps if result.get("skipped") else 0
@@ -186,6 +192,8 @@ def add_arguments(parser) -> None:
   parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", dest="settings",
                       help="a `mqes-jax train` setting for every cell, over the file's (TOML value, repeatable), "
                            "e.g. --set overlap_evaluation=true")
+  parser.add_argument("--stop-after", type=float, default=None, metavar="SECONDS",
+                      help="stop cleanly, checkpointed, before this many seconds from now (rerun to resume)")
   parser.add_argument("--no-progress", action="store_true")
 
 
@@ -215,7 +223,11 @@ def run(ns) -> int:
   except ValueError as e:
     print(f"mqes-jax sweep: error: {e}", file=sys.stderr)
     return 2
+  if ns.stop_after is not None and ns.stop_after <= 0:
+    print(f"mqes-jax sweep: error: --stop-after must be > 0 seconds, got {ns.stop_after}", file=sys.stderr)
+    return 2
+  stop_at = None if ns.stop_after is None else time.time() + ns.stop_after
   result = run_sweep(sweep, progress=not ns.no_progress, log=lambda m: print(m, file=sys.stderr),
-                     checkpoint_every_s=ns.checkpoint_every)
+                     checkpoint_every_s=ns.checkpoint_every, stop_at=stop_at)
   print(json.dumps({"out": result["out"], "cells": result["cells"]}))
   return 0

@@ -172,3 +172,31 @@ def test_set_overrides_every_cell_with_typed_values(tmp_path):
       parse_settings([bad])
   with pytest.raises(ValueError, match="unknown setting.*'betta'"):
     load_sweep(f, parse_settings(["betta=1.0"]))
+
+
+def test_deadline_stops_after_a_whole_chunk_checkpointed_and_resumes_bit_exact(uninterrupted, tmp_path, monkeypatch):
+  # A clock that reads "far past the deadline" from its second reading on: the run must finish the
+  # chunk it started, checkpoint it, and stop; resuming then completes it exactly as uninterrupted.
+  import time as real_time
+  import types
+
+  from mqes_jax import checkpoint, runner
+
+  readings = []
+  fake_time = lambda: (readings.append(1), 0.0 if len(readings) == 1 else 1e9)[1]
+  monkeypatch.setattr(runner, "time", types.SimpleNamespace(time=fake_time, perf_counter=real_time.perf_counter))
+  first = train_run(CFG, tmp_path, progress=False, stop_at=100.0)
+  assert first["summary"] is None and len(first["rows"]) == CFG.chunk_epochs * CFG.seeds
+  assert checkpoint.latest_epoch(tmp_path) == CFG.chunk_epochs
+  monkeypatch.undo()
+  train_run(CFG, tmp_path, progress=False)
+  assert (tmp_path / "metrics.csv").read_text() == (uninterrupted / "metrics.csv").read_text()
+
+
+def test_stop_after_must_be_positive(tmp_path, capsys):
+  from mqes_jax import cli
+
+  f = tmp_path / "s.toml"
+  f.write_text('tasks = ["point_mass"]\nalgos = ["sac"]\n')
+  assert cli.main(["sweep", str(f), "--stop-after", "0", "--out", str(tmp_path / "o")]) == 2
+  assert "--stop-after must be > 0 seconds, got 0.0" in capsys.readouterr().err
