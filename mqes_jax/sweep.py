@@ -99,8 +99,10 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
       raise ValueError(f"{path}: grid.{k} must be a non-empty list, got {v!r}")
   grid = tuple(dict(zip(grid_spec, values)) for values in itertools.product(*grid_spec.values())) if grid_spec else ()
 
-  if "algo" in grid_spec:
-    raise ValueError(f"{path}: grid.algo is not allowed; list algorithms in 'algos' (and set share_programs)")
+  from mqes_jax.runner import GRID_ALGO, grid_members
+
+  if GRID_ALGO in grid_spec:
+    raise ValueError(f"{path}: grid.{GRID_ALGO} is not allowed; list algorithms in 'algos' (and set share_programs)")
   share = spec.get("share_programs", False)
   if not isinstance(share, bool):
     raise ValueError(f"{path}: share_programs must be true or false, got {share!r}")
@@ -123,10 +125,8 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
     config = config_from_flat(flat).validate()
     cell_grid = grid
     if len(group) > 1:
-      cell_grid = tuple({**p, "algo": a} for p in (grid or ({},)) for a in group)
+      cell_grid = tuple({**p, GRID_ALGO: a} for p in (grid or ({},)) for a in group)
     cells.append(Cell(task, "+".join(group), config, cell_grid))
-  from mqes_jax.runner import grid_members
-
   for cell in cells:  # checked here, before anything compiles
     if cell.grid:
       grid_members(cell.config, cell.grid)
