@@ -63,6 +63,8 @@ TARGETS = {
     "single_seed_vs_brax_min": 1.5,
     "mqes_vs_dsac_time_max": 1.15,
     "update_matmul_fraction_min": 0.60,
+    "gpu_seeds_vs_brax_min": 20.0,  # on a GPU: sac with this many vmapped seeds, aggregate, vs Brax's single run
+    "gpu_seeds": 32,
 }
 
 
@@ -1141,6 +1143,10 @@ def summarise(results: dict, opts: Options) -> dict:
   for r in train:
     if "error" not in r and brax_sps:
       r["vs_brax"] = r["env_steps_per_s"] / brax_sps
+  r = _row(train, algo="sac", seeds=TARGETS["gpu_seeds"])
+  if not on_cpu and r and brax_sps:
+    check(f"sac, {TARGETS['gpu_seeds']} seeds (aggregate) vs Brax SAC's single run", r["vs_brax"],
+          TARGETS["gpu_seeds_vs_brax_min"], ">=", "GPU target: vmapped seeds nearly free")
   for seeds in opts.seeds:
     d = _row(train, algo="dsac", seeds=seeds)
     for algo in ("mqes_g", "mqes_q"):

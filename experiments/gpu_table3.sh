@@ -7,27 +7,36 @@
 #   env: SEEDS (5), DEADLINE_S (540: every run is stopped this many seconds after the start, so its
 #        finished epochs come back within the device's 600 s per call), XLA_FLAGS (passed through),
 #        SETTINGS ("--set overlap_evaluation=true": evaluation stepped alongside training, the same
-#        numbers in about half the sequential steps), CHECKPOINT_S (120; each run also stops itself,
-#        checkpointed, 15 s before the deadline after its last chunk that fits)
+#        numbers in about half the sequential steps; add e.g. "--set physics_iterations=1" here),
+#        CHECKPOINT_S (120; each run also stops itself, checkpointed, 15 s before the deadline after
+#        its last chunk that fits), MPS (1: start NVIDIA's multi-process service first, so the
+#        processes' small kernels can run at once instead of taking turns; not yet measured)
 #
-# Results are those of `mqes-jax sweep`. Seen on an H100
-# (2026-12-14): ant-like tasks are latency-bound (seeds nearly free, hence the shared programs);
-# humanoid-like tasks kept the card at 100% with 4 processes and ran far slower than 1 process.
-# Runs write under .table3_work/ (git-ignored: checkpoints hold the replay buffer, far too big to
-# return). A warm device keeps that folder between calls, so a call made within its idle window
-# resumes the cells from their last checkpoint; a fresh machine starts them again. The small files
-# (config.json, metrics.csv, summary.json) and each run's log are copied to $OUT/table3.
+# Results are those of `mqes-jax sweep`. Seen on an H100 and an H200 (2026-12-14): an MJX step at a
+# few environments is a long chain of small kernels; several processes take turns on the card
+# (nvidia-smi at 100%), so N processes each run about N times slower than one alone
+# (results/README.md). Runs write under .table3_work/ (git-ignored: checkpoints hold the replay
+# buffer, far too big to return). A warm device keeps that folder between calls, so a call made
+# within its idle window resumes the cells from their last checkpoint; a fresh machine starts them
+# again. The small files (config.json, metrics.csv, summary.json, the sweep's report) and each
+# run's log come back as one archive, $OUT/table3.tgz (the device returns at most 8 files, 2
+# folders deep); unpack it here with `tar xzf table3.tgz -C results/table3`.
 set -u
 start=$(date +%s)
 source benchmarks/device_setup.sh || exit 1
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 tasks=$1; groups=${2:-"sac dsac,mqes_g,mqes_q"}; seeds=${SEEDS:-5}; deadline=${DEADLINE_S:-540}
 settings=${SETTINGS:-"--set overlap_evaluation=true"}; checkpoint_s=${CHECKPOINT_S:-120}
-work=$PWD/.table3_work; logs=$OUT/table3/logs; mkdir -p "$work" "$logs"
+work=$PWD/.table3_work; logs=$work/logs; mkdir -p "$work" "$logs"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$logs/card.txt"
 echo "XLA_FLAGS=${XLA_FLAGS:-}" >> "$logs/card.txt"
-nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 15 > "$logs/gpu_util.csv" 2>&1 &
+nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 15 > "$logs/gpu_util-$(date +%H%M%S).csv" 2>&1 &
 util_pid=$!
+if [ "${MPS:-0}" = 1 ]; then
+  export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps_pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps_log
+  mkdir -p /tmp/mps_pipe /tmp/mps_log && nvidia-cuda-mps-control -d && echo "MPS on" | tee -a "$logs/card.txt"
+fi
+pids=()
 left=$(( deadline - ($(date +%s) - start) ))
 for t in ${tasks//,/ }; do
   for a in $groups; do
@@ -38,13 +47,16 @@ for t in ${tasks//,/ }; do
       timeout --signal=TERM "$left" python3 -m mqes_jax.cli sweep experiments/table3.toml --tasks "$t" \
         --algos "$a" --share-programs --seeds "$seeds" --out "$work" --no-progress $settings \
         --stop-after $(( left - 15 )) \
-        --checkpoint-every "$checkpoint_s" >> "$logs/$t-${a//,/+}.log" 2>&1
+        --checkpoint-every "$checkpoint_s" >> "$logs/$t-${a//,/_}.log" 2>&1
       echo "$t $a rc=$? wall_s=$(( $(date +%s) - s ))" | tee -a "$logs/walls.txt"
     ) &
+    pids+=($!)
   done
 done
-wait
-cd "$work" && find . \( -name metrics.csv -o -name config.json -o -name summary.json \) \
-  -exec cp --parents {} "$OUT/table3/" \;
+wait "${pids[@]}"  # the sweeps only: a bare `wait` would also wait for the nvidia-smi logger
 kill $util_pid
-echo "total wall_s=$(( $(date +%s) - start ))"
+[ "${MPS:-0}" = 1 ] && echo quit | nvidia-cuda-mps-control
+echo "total wall_s=$(( $(date +%s) - start ))" | tee -a "$logs/walls.txt"
+cd "$work" && find . \( -name metrics.csv -o -name config.json -o -name summary.json -o -path './logs/*' \
+  -o -path './report/*' \) -type f -size -4M -print0 | tar czf "$OUT/table3.tgz" --null -T -
+ls -la "$OUT/table3.tgz"; tail -n 3 "$logs"/*.log
