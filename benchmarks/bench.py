@@ -315,6 +315,8 @@ class Options:
   sections: tuple[str, ...]
   quick: bool
   out: str
+  physics_iterations: int | None = None
+  physics_ls_iterations: int | None = None
 
   @property
   def micro_reps(self) -> int:
@@ -367,6 +369,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="how many times a contended window is measured again (the least contended is kept)")
   parser.add_argument("--contention-wait", type=float, default=CONTENTION["wait_s"],
                       help="before each timed window, wait up to this many seconds for other processes to go quiet")
+  parser.add_argument("--physics-iterations", type=int, default=None,
+                      help="MJX solver iterations of the task's model (default: the task's own; changes the physics)")
+  parser.add_argument("--physics-ls-iterations", type=int, default=None,
+                      help="MJX line-search steps of the task's model (default: the task's own; changes the physics)")
   parser.add_argument("--tag", default="", help="text appended to the output file names")
   parser.add_argument("--out", default="benchmarks/results", help="output folder for the JSON and markdown")
 
@@ -390,6 +396,14 @@ def options_from_args(ns, platform_name: str) -> Options:
   for s in sections:
     if s not in SECTIONS:
       raise ValueError(f"unknown section {s!r}; valid: {', '.join(SECTIONS)}")
+  physics = {"physics_iterations": ns.physics_iterations, "physics_ls_iterations": ns.physics_ls_iterations}
+  for name, value in physics.items():
+    if value is not None and value < 1:
+      raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+  if physics != {"physics_iterations": None, "physics_ls_iterations": None}:
+    from mqes_jax.envs import check_physics_task
+
+    check_physics_task(task)
   return Options(
       task=task,
       algos=algos,
@@ -410,6 +424,7 @@ def options_from_args(ns, platform_name: str) -> Options:
       sections=sections,
       quick=quick,
       out=ns.out,
+      **physics,
   )
 
 
@@ -421,7 +436,8 @@ def _config(opts: Options, algo: str, seeds: int = 1, capacity: int | None = Non
       task=opts.task, algo=algo, seeds=seeds, steps=100_000_000, steps_per_epoch=100, episode_length=100,
       warmup_steps=100 * opts.warmup_epochs, batch_size=256, hidden_sizes=(256, 256),
       buffer_capacity=capacity or opts.capacity, eval_every=1_000_000_000,
-      epochs_per_chunk=opts.chunk_epochs).validate()
+      epochs_per_chunk=opts.chunk_epochs, physics_iterations=opts.physics_iterations,
+      physics_ls_iterations=opts.physics_ls_iterations).validate()
 
 
 # -- the package's update ---------------------------------------------------------------------------
@@ -1223,6 +1239,12 @@ def render_markdown(results: dict) -> str:
   out.append(f"- task {o['task']}; protocol: 1 env per seed, 1 gradient step per env step, batch 256, 256x256, "
              f"episodes and epochs of 100 steps; replay capacity {o['capacity']:,} per seed (benchmark setting); "
              f"total wall {_fmt(results.get('wall_s'))} s")
+  solver = {k: o.get(k) for k in ("physics_iterations", "physics_ls_iterations") if o.get(k) is not None}
+  if solver:
+    out.append(f"- MJX solver changed from the task's own (changes the physics): "
+               + ", ".join(f"{k} {v}" for k, v in solver.items()))
+  if m.get("xla_flags"):
+    out.append(f"- XLA_FLAGS: `{m['xla_flags']}`")
   out.append("")
   s = results.get("summary", {})
   tr = results.get("train", {}).get("rows", [])
@@ -1389,7 +1411,7 @@ def run(ns) -> int:
   from mqes_jax.envs import make_task
   from mqes_jax.train import make_trainer
 
-  task = make_task(opts.task, 100)
+  task = make_task(opts.task, 100, opts.physics_iterations, opts.physics_ls_iterations)
   shapes = {"obs_size": task.obs_size, "action_size": task.action_size}
   results["task_shapes"] = shapes
 

@@ -72,6 +72,10 @@ class TrainConfig:
   """Evaluate every this many epochs."""
   overlap_evaluation: bool = False
   """Step each epoch's evaluation episodes alongside the next epoch's training steps (one env call per step for both) instead of in a loop of their own: the same evaluations (same policy, same keys) and the same training, in about half the sequential steps. Worth it where a step is latency-bound (a GPU); needs episode_length <= steps_per_epoch."""
+  physics_iterations: Optional[int] = None
+  """MJX constraint-solver iterations (the model's `opt.iterations`). None keeps the task's own: Brax sets 1 for ant and humanoid on MJX, and keeps the XML's 4 for hopper, walker2d and halfcheetah. Fewer iterations make a GPU step much faster, and they change the physics, so report any change."""
+  physics_ls_iterations: Optional[int] = None
+  """MJX line-search steps per solver iteration (the model's `opt.ls_iterations`). None keeps the task's own: 4 for Brax's ant and humanoid, MuJoCo's 50 elsewhere. It changes the physics, like physics_iterations."""
   epochs_per_chunk: int = 10
   """Epochs per compiled host call (metrics are written after each); rounded down to a divisor of the epoch count."""
   learning: LearningHyperparams = LearningHyperparams()
@@ -129,6 +133,14 @@ class TrainConfig:
           f"got episode_length={self.episode_length}, steps_per_epoch={self.steps_per_epoch}")
     if self.warmup_steps is not None and not 0 <= self.warmup_steps <= self.steps:
       raise ValueError(f"warmup_steps must be in [0, steps={self.steps}], got {self.warmup_steps}")
+    for name in ("physics_iterations", "physics_ls_iterations"):
+      value = getattr(self, name)
+      if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 1):
+        raise ValueError(f"{name} must be an integer >= 1 or None (the task's own), got {value!r}")
+    if (self.physics_iterations, self.physics_ls_iterations) != (None, None):
+      from mqes_jax.envs import check_physics_task
+
+      check_physics_task(self.task)
     if self.buffer_capacity is not None and self.buffer_capacity < 1:
       raise ValueError(f"buffer_capacity must be >= 1, got {self.buffer_capacity}")
     if not self.hidden_sizes or any(h < 1 for h in self.hidden_sizes):

@@ -156,7 +156,8 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
   config.validate()
   behaviour_algos = check_behaviour_algos(config.algo, behaviour_algos)
   algo = get_algorithm(config.algo)
-  task = task or make_task(config.task, config.episode_length)
+  task = task or make_task(config.task, config.episode_length, config.physics_iterations,
+                           config.physics_ls_iterations)
   num_outputs = config.num_quantiles if algo.critic == "quantile" else 1
   nets = make_networks(task.obs_size, task.action_size, config.hidden_sizes, num_outputs)
   critic_loss_fn = losses.quantile_critic_loss if algo.critic == "quantile" else losses.scalar_critic_loss

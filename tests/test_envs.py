@@ -69,3 +69,25 @@ def test_paper_tasks_are_registered_and_sized_without_a_reset():
 def test_unknown_task_names_valid_ones():
   with pytest.raises(ValueError, match="valid tasks: .*ant"):
     make_task("antt")
+
+
+def test_physics_solver_override_reaches_the_stepped_model():
+  # sparse_hopper: a wrapper around Brax's hopper, whose MJX model keeps the XML's 4 solver
+  # iterations and MuJoCo's 50 line-search steps.
+  default = make_task("sparse_hopper")
+  fast = make_task("sparse_hopper", physics_iterations=1, physics_ls_iterations=3)
+  assert (default.env.unwrapped.sys.opt.iterations, default.env.unwrapped.sys.opt.ls_iterations) == (4, 50)
+  assert (fast.env.unwrapped.sys.opt.iterations, fast.env.unwrapped.sys.opt.ls_iterations) == (1, 3)
+
+  def lowered_step(task):  # lowering only (no XLA compile): the program the training loop would run
+    state = jax.eval_shape(task.reset, jax.random.key(0))
+    return jax.jit(task.step).lower(state, jnp.zeros(task.action_size), jax.random.key(1)).as_text()
+
+  # MJX runs its solver as a while loop only for more than one iteration, and the line search as a
+  # scan of ls_iterations steps: the step that the task runs uses the model set here.
+  default_text, fast_text = lowered_step(default), lowered_step(fast)
+  assert fast_text.count("stablehlo.while") < default_text.count("stablehlo.while")
+  assert "dense<50> : tensor<i32>" in default_text  # the line search's trip count
+  assert "dense<50> : tensor<i32>" not in fast_text
+  with pytest.raises(ValueError, match="no MJX model"):
+    make_task("point_mass", physics_iterations=1)

@@ -99,6 +99,8 @@ def test_pure_train_function_vmaps_over_keys():
     (["--seeds", "0"], "seeds must be"),
     (["--steps", "150"], "multiple of steps_per_epoch"),
     (["--variant", "cauchy"], "gaussian"),
+    (["--physics-iterations", "0"], "physics_iterations must be an integer >= 1"),
+    (["--task", "point_mass", "--physics-ls-iterations", "4"], "tasks with one: ant"),
 ])
 def test_bad_arguments_are_refused_before_compiling(argv, message, capsys, monkeypatch):
   import mqes_jax.runner as runner

@@ -3,6 +3,7 @@
 from mqes_jax.envs.tasks import (
     DEFAULT_EPISODE_LENGTH,
     Task,
+    check_physics_task,
     check_task_name,
     make_task,
     register_task,
@@ -17,6 +18,7 @@ __all__ = [
     "StepInfo",
     "Task",
     "Transition",
+    "check_physics_task",
     "check_task_name",
     "EpisodeFns",
     "make_episode_fns",

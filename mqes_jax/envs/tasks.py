@@ -26,13 +26,15 @@ class TaskSpec:
   build: Callable[[], object]
   """Returns the Brax environment (already wrapped for variants)."""
   description: str
+  mjx: bool = True
+  """Whether the environment steps an MJX model (``env.unwrapped.sys``) whose solver can be set."""
 
 
 _TASKS: dict[str, TaskSpec] = {}
 
 
-def register_task(name: str, build: Callable[[], object], description: str) -> None:
-  _TASKS[name] = TaskSpec(name=name, build=build, description=description)
+def register_task(name: str, build: Callable[[], object], description: str, mjx: bool = True) -> None:
+  _TASKS[name] = TaskSpec(name=name, build=build, description=description, mjx=mjx)
 
 
 def task_names() -> list[str]:
@@ -47,6 +49,23 @@ def check_task_name(name: str) -> None:
   """Raises a ValueError naming the valid tasks; cheap, called before anything compiles."""
   if name not in _TASKS:
     raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(task_names())}")
+
+
+def check_physics_task(name: str) -> None:
+  """Raises a ValueError unless the task steps an MJX model (the solver settings apply to it)."""
+  check_task_name(name)
+  if not _TASKS[name].mjx:
+    raise ValueError(f"task {name!r} has no MJX model, so physics_iterations and physics_ls_iterations do not "
+                     f"apply; tasks with one: {', '.join(n for n in task_names() if _TASKS[n].mjx)}")
+
+
+def set_solver(env, iterations: int | None = None, ls_iterations: int | None = None):
+  """Sets the MJX solver's iterations and line-search steps of ``env``'s model in place (None: keep)."""
+  base = env.unwrapped  # variants are wrappers; the model lives on the innermost Brax env
+  replace = {k: v for k, v in (("opt.iterations", iterations), ("opt.ls_iterations", ls_iterations)) if v is not None}
+  if replace:
+    base.sys = base.sys.tree_replace(replace)
+  return env
 
 
 @contextlib.contextmanager
@@ -83,10 +102,14 @@ class Task(NamedTuple):
   """``advance(state, action, env.step(state.env_state, action), fresh)`` = ``step_to(state, action, fresh)``"""
 
 
-def make_task(name: str, episode_length: int = DEFAULT_EPISODE_LENGTH) -> Task:
+def make_task(name: str, episode_length: int = DEFAULT_EPISODE_LENGTH, physics_iterations: int | None = None,
+              physics_ls_iterations: int | None = None) -> Task:
+  """The task by name; ``physics_*`` override its MJX solver settings (None: the task's own)."""
   check_task_name(name)
+  if (physics_iterations, physics_ls_iterations) != (None, None):
+    check_physics_task(name)
   with quiet_brax_import():
-    env = _TASKS[name].build()
+    env = set_solver(_TASKS[name].build(), physics_iterations, physics_ls_iterations)
   reset, step, step_to, advance = make_episode_fns(env, episode_length)
   # Shapes by abstract evaluation: Brax's eager ``env.observation_size`` runs a real reset
   # (tens of seconds on CPU for MJX); ``eval_shape`` traces without compiling.
@@ -128,7 +151,8 @@ def _point_mass():
   return PointMass()
 
 
-register_task("point_mass", _point_mass, "Pure-JAX 2-D reaching (no physics engine); compiles in seconds, for tests.")
+register_task("point_mass", _point_mass, "Pure-JAX 2-D reaching (no physics engine); compiles in seconds, for tests.",
+              mjx=False)
 
 
 # -- Task variants (issue 4): sparse rewards (Sec. 5.3) and Stochastic Ant (Sec. 5.4.1). ----------
