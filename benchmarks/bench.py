@@ -506,7 +506,9 @@ def bench_matmul(opts: Options, shapes: dict) -> dict:
 
 
 def bench_env(opts: Options, task) -> dict:
-  """The task's episode step (Brax MJX step + time limit + auto-reset) alone, in a jitted scan."""
+  """The task's episode step (Brax MJX step + time limit + auto-reset) alone, in a jitted scan. As in
+  the training loop, the call's reset states are drawn in one batched call before its steps (one
+  fresh state per step and environment, taken where an episode ends), not one reset per step."""
   import jax
 
   rows = []
@@ -514,12 +516,15 @@ def bench_env(opts: Options, task) -> dict:
     steps = 100 if batch <= 16 else 20
 
     def roll(states, key, batch=batch, steps=steps):
-      def body(s, k):
-        ka, ks = jax.random.split(k)
-        action = jax.random.uniform(ka, (batch, task.action_size), minval=-1.0, maxval=1.0)
-        s, transition, _ = jax.vmap(task.step)(s, action, jax.random.split(ks, batch))
+      k_resets, k_steps = jax.random.split(key)
+      resets = jax.vmap(jax.vmap(task.reset))(jax.random.split(k_resets, (steps, batch)))
+
+      def body(s, xs):
+        k, fresh = xs
+        action = jax.random.uniform(k, (batch, task.action_size), minval=-1.0, maxval=1.0)
+        s, transition, _ = jax.vmap(task.step_to)(s, action, fresh)
         return s, transition.reward.sum()
-      return jax.lax.scan(body, states, jax.random.split(key, steps))
+      return jax.lax.scan(body, states, (jax.random.split(k_steps, steps), resets))
 
     states = jax.jit(jax.vmap(task.reset))(jax.random.split(jax.random.key(0), batch))
     t = _now()
@@ -540,8 +545,10 @@ def bench_env(opts: Options, task) -> dict:
     _log(f"env step batch {batch}: {rows[-1]['ms_per_batched_step']:.3f} ms per batched step, "
          f"{rows[-1]['env_steps_per_s']:,.0f} env steps/s (compile {compile_s:.1f}s)")
     del box, states, compiled
-  return {"rows": rows, "what": "jit(scan(vmap(task.step))) with uniform random actions; includes the time "
-                                "limit and auto-reset the training loop uses"}
+  return {"rows": rows, "what": "jit(scan(vmap(task.step_to))) with uniform random actions; includes the time "
+                                "limit and auto-reset the training loop uses, with the call's reset states drawn "
+                                "in one batched call first (as the loop draws an epoch's); until 2026-12-14 17:10 "
+                                "this section computed a reset on every step"}
 
 
 def bench_buffer(opts: Options, transition_spec) -> dict:
