@@ -47,18 +47,23 @@ TABLE3: dict[str, tuple[str, int, dict[str, tuple[float, float]]]] = {
 PAPER_TASKS = tuple(TABLE3)
 
 
+def base_task(task: str) -> str:
+  """``"hopper [physics_ls_iterations=4]"`` (a run with changed physics, as the report names it) -> ``"hopper"``."""
+  return task.split(" [", 1)[0]
+
+
 def paper_value(task: str, algo: str) -> tuple[float, float] | None:
   """(mean, std) of the paper's Table 3 for this task and algorithm, or None if it has none."""
-  row = TABLE3.get(task)
+  row = TABLE3.get(base_task(task))
   return None if row is None else row[2].get(algo)
 
 
 def paper_budget(task: str) -> int | None:
   """The paper's training budget (env steps) for the task, or None."""
-  row = TABLE3.get(task)
+  row = TABLE3.get(base_task(task))
   return None if row is None else row[1]
 
 
 def paper_task_name(task: str) -> str | None:
-  row = TABLE3.get(task)
+  row = TABLE3.get(base_task(task))
   return None if row is None else row[0]

@@ -49,6 +49,10 @@ IQM_METHODS = ("trim", "fractional")
 IGNORED_CONFIG_FIELDS = frozenset({"seed", "seeds", "epochs_per_chunk", "overlap_evaluation", "out", "out_dir"})
 """Config fields that never distinguish cells: runs differing only in these are merged (seeds pooled)."""
 
+PHYSICS_FIELDS = ("physics_iterations", "physics_ls_iterations")
+"""Config fields that change the task's physics: a run that sets them is reported as a task of its own,
+``"hopper [physics_ls_iterations=4]"`` (compared with the paper's hopper row, and named so in every table)."""
+
 ALGO_ORDER = ("sac", "dsac", "oac", "doac", "mqes_g", "mqes_q")
 
 
@@ -423,11 +427,12 @@ def load_cells(root: str | os.PathLike, skip: Iterable[str | os.PathLike] = (),
 
   by_pair: dict[tuple[str, str], list] = {}
   for u in units:
-    by_pair.setdefault((u[1]["task"], u[1]["algo"]), []).append(u)
+    by_pair.setdefault((_task_of(u[1]), u[1]["algo"]), []).append(u)
 
   cells: dict[tuple, Cell] = {}
   for (task, algo), group in by_pair.items():
-    keys = list(dict.fromkeys(k for u in group for k in list(u[1]) + u[4] if k not in ("task", "algo")))
+    keys = list(dict.fromkeys(k for u in group for k in list(u[1]) + u[4]
+                              if k not in ("task", "algo") + PHYSICS_FIELDS))
     forced_any = {k for u in group for k in u[4]}
     label_keys = [k for k in keys if k in forced_any or (
         k not in ignore and len({_value_text(u[1].get(k, _MISSING)) for u in group}) > 1)]
@@ -457,6 +462,12 @@ def load_cells(root: str | os.PathLike, skip: Iterable[str | os.PathLike] = (),
   return sorted(cells.values(), key=_cell_sort_key)
 
 
+def _task_of(flat: dict) -> str:
+  """The task a run reports under: its task name, plus the physics settings it changed."""
+  changed = [f"{k}={_value_text(flat[k])}" for k in PHYSICS_FIELDS if flat.get(k) not in (None, "", "None")]
+  return flat["task"] + (f" [{', '.join(changed)}]" if changed else "")
+
+
 def _algo_rank(algo: str) -> tuple:
   return (ALGO_ORDER.index(algo), "") if algo in ALGO_ORDER else (len(ALGO_ORDER), algo)
 
@@ -471,8 +482,8 @@ def _cell_sort_key(c: Cell) -> tuple:
 
 
 def _task_rank(task: str) -> tuple:
-  tasks = paper_results.PAPER_TASKS
-  return (tasks.index(task), "") if task in tasks else (len(tasks), task)
+  tasks, base = paper_results.PAPER_TASKS, paper_results.base_task(task)
+  return (tasks.index(base), task) if base in tasks else (len(tasks), task)
 
 
 # ------------------------------------------------------------------------------------------------

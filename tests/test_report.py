@@ -451,3 +451,23 @@ def test_orderings_section(sweep):
   assert rows[("ant", "dsac >= sac")]["verdict"].startswith("not judged")
   assert rows[("point_mass", "mqes_g >= dsac")]["verdict"].startswith("not judged")
   assert ("ant", "mqes_q >= dsac") not in rows  # no mqes_q cell
+
+
+def test_changed_physics_is_reported_as_a_task_of_its_own(tmp_path):
+  # hopper with the task's own solver, and all four algorithms again with the line search capped
+  for algo, base in (("sac", 10.0), ("dsac", 20.0), ("mqes_g", 30.0), ("mqes_q", 40.0)):
+    scores = {s: base + s for s in range(5)}
+    write_run(tmp_path / f"own_{algo}", make_config("hopper", algo, physics_iterations=None,
+                                                    physics_ls_iterations=None), scores)
+    write_run(tmp_path / f"ls4_{algo}", make_config("hopper", algo, physics_ls_iterations=4),
+              {s: v + 100.0 for s, v in scores.items()})
+  result = rp.report(tmp_path, last_epochs=2, bootstrap=100, plots=False)
+  cells = {(r["task"], r["label"]): r for r in result["cells"]}
+  variant = "hopper [physics_ls_iterations=4]"
+  assert set(cells) == {(t, a) for t in ("hopper", variant) for a in ("sac", "dsac", "mqes_g", "mqes_q")}
+  assert cells[(variant, "sac")]["mean"] == pytest.approx(cells[("hopper", "sac")]["mean"] + 100.0)
+  # the paper's hopper row sits beside both, and the orderings are judged within each task
+  assert cells[(variant, "mqes_g")]["paper_mean"] == cells[("hopper", "mqes_g")]["paper_mean"] is not None
+  verdicts = {(o["task"], o["claim"]): o["verdict"] for o in rp.orderings(result["cells"], reps=200)}
+  assert verdicts[(variant, "mqes_g >= dsac")] == verdicts[("hopper", "mqes_g >= dsac")] == "supports"
+  assert variant in Path(result["results_md"]).read_text()
