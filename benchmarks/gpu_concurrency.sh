@@ -9,6 +9,7 @@
 # are long (--min-time 8) so that the copies' windows overlap. Writes $OUT/concurrency.txt.
 set -u
 source benchmarks/device_setup.sh || exit 1
+export XLA_PYTHON_CLIENT_PREALLOCATE=false  # each copy would otherwise reserve 75% of the card
 task=${1:-hopper}; batch=${2:-55}; counts=${3:-"1 2 4"}
 out=${OUT:-/tmp}/concurrency.txt
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$out"
