@@ -73,7 +73,7 @@ class TrainConfig:
   overlap_evaluation: bool = False
   """Step each epoch's evaluation episodes alongside the next epoch's training steps (one env call per step for both) instead of in a loop of their own: the same evaluations (same policy, same keys) and the same training, in about half the sequential steps. Worth it where a step is latency-bound (a GPU); needs episode_length <= steps_per_epoch."""
   physics_iterations: Optional[int] = None
-  """MJX constraint-solver iterations (the model's `opt.iterations`). None keeps the task's own: Brax sets 1 for ant and humanoid on MJX, and keeps the XML's 4 for hopper, walker2d and halfcheetah. Fewer iterations make a GPU step much faster, and they change the physics, so report any change."""
+  """MJX constraint-solver iterations (the model's `opt.iterations`). None keeps the task's own: Brax sets 1 for ant and humanoid on MJX and keeps the XML's value elsewhere (4 for hopper, walker2d and halfcheetah). Fewer iterations make a GPU step much faster, and they change the physics, so report any change (`mqes-jax report` names such runs as a task of their own). Sparse variants keep the thresholds calibrated under the task's own settings."""
   physics_ls_iterations: Optional[int] = None
   """MJX line-search steps per solver iteration (the model's `opt.ls_iterations`). None keeps the task's own: 4 for Brax's ant and humanoid, MuJoCo's 50 elsewhere. It changes the physics, like physics_iterations."""
   epochs_per_chunk: int = 10
