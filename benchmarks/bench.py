@@ -396,14 +396,10 @@ def options_from_args(ns, platform_name: str) -> Options:
   for s in sections:
     if s not in SECTIONS:
       raise ValueError(f"unknown section {s!r}; valid: {', '.join(SECTIONS)}")
-  physics = {"physics_iterations": ns.physics_iterations, "physics_ls_iterations": ns.physics_ls_iterations}
-  for name, value in physics.items():
-    if value is not None and value < 1:
-      raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
-  if physics != {"physics_iterations": None, "physics_ls_iterations": None}:
-    from mqes_jax.envs import check_physics_task
+  from mqes_jax.config import PHYSICS_FIELDS, TrainConfig
 
-    check_physics_task(task)
+  physics = {name: getattr(ns, name) for name in PHYSICS_FIELDS}
+  TrainConfig(task=task, **physics).validate()  # the package's own checks of these values, before compiling
   return Options(
       task=task,
       algos=algos,
@@ -1246,7 +1242,9 @@ def render_markdown(results: dict) -> str:
   out.append(f"- task {o['task']}; protocol: 1 env per seed, 1 gradient step per env step, batch 256, 256x256, "
              f"episodes and epochs of 100 steps; replay capacity {o['capacity']:,} per seed (benchmark setting); "
              f"total wall {_fmt(results.get('wall_s'))} s")
-  solver = {k: o.get(k) for k in ("physics_iterations", "physics_ls_iterations") if o.get(k) is not None}
+  from mqes_jax.config import PHYSICS_FIELDS
+
+  solver = {k: o.get(k) for k in PHYSICS_FIELDS if o.get(k) is not None}
   if solver:
     out.append(f"- MJX solver changed from the task's own (changes the physics): "
                + ", ".join(f"{k} {v}" for k, v in solver.items()))

@@ -7,3 +7,10 @@
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache_device  # git-ignored: kept by a warm device between calls
 python3 -c "import jax, brax, mujoco; print('jax', jax.__version__, jax.devices(), 'brax', brax.__version__, 'mujoco', mujoco.__version__)" 2>&1 | grep -v -i warp
+
+# NVIDIA's multi-process service, for scripts that run several processes on the card at once.
+mps_start() {
+  export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps_pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps_log
+  mkdir -p /tmp/mps_pipe /tmp/mps_log && nvidia-cuda-mps-control -d
+}
+mps_stop() { echo quit | nvidia-cuda-mps-control; }

@@ -23,11 +23,9 @@ run_copies() {  # $1: label, $2: number of copies
   wait "${pids[@]}"
 }
 for n in $counts; do run_copies "mps=off" "$n"; done
-export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps_pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps_log
-mkdir -p /tmp/mps_pipe /tmp/mps_log
-if nvidia-cuda-mps-control -d; then
+if mps_start; then
   for n in $counts; do run_copies "mps=on" "$n"; done
-  echo quit | nvidia-cuda-mps-control
+  mps_stop
 else
   echo "MPS could not start" | tee -a "$out"
 fi

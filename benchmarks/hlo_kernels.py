@@ -62,7 +62,7 @@ def _refs(line: str, key: str) -> list[str]:
   return [r.strip().lstrip("%") for r in m.group(1).split(",") if r.strip()]
 
 
-class Counter_:
+class KernelCounter:
   def __init__(self, comps: dict[str, list[str]], unknown_trips: int):
     self.comps, self.unknown_trips = comps, unknown_trips
     self.memo: dict[str, float] = {}
@@ -81,8 +81,7 @@ class Counter_:
         m = re.search(r'"known_trip_count":\{"n":"(\d+)"', line)
         trips = int(m.group(1)) if m else None
         per_iter = self.kernels(body, multiplier * (trips or self.unknown_trips)) + self.kernels(cond, 0)
-        self.loops.append({"body": body, "trips": trips, "kernels_per_iteration": per_iter,
-                           "calls_weight": multiplier})
+        self.loops.append({"body": body, "trips": trips, "kernels_per_iteration": per_iter})
         total += per_iter * (trips if trips is not None else self.unknown_trips)
       elif op == "conditional":
         branches = _refs(line, "branch_computations") or (_refs(line, "true_computation")
@@ -111,7 +110,7 @@ def main(argv=None) -> int:
     comps, entry = parse(path.read_text())
   except ValueError as e:
     parser.error(str(e))
-  c = Counter_(comps, ns.unknown_trips)
+  c = KernelCounter(comps, ns.unknown_trips)
   total = c.kernels(entry)
   print(f"{path.name}: about {total:,.0f} kernel launches per call "
         f"(loops without a trip count at {ns.unknown_trips} iteration(s) each)")

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -94,7 +95,7 @@ def main(argv=None) -> int:
     stem.parent.mkdir(parents=True, exist_ok=True)
     import jax
 
-    meta = {"command": "python -m benchmarks.mjx_solver_check " + " ".join(argv or __import__("sys").argv[1:]),
+    meta = {"command": "python -m benchmarks.mjx_solver_check " + " ".join(sys.argv[1:] if argv is None else argv),
             "date": _dt.datetime.now().astimezone().isoformat(timespec="seconds"), "backend": jax.default_backend(),
             "steps": ns.steps, "envs": ns.envs, "actions": "uniform random in [-1, 1], the same for every setting"}
     stem.with_suffix(".json").write_text(json.dumps({**meta, "rows": rows}, indent=1) + "\n")

@@ -32,10 +32,7 @@ nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | 
 echo "XLA_FLAGS=${XLA_FLAGS:-}" >> "$logs/card.txt"
 nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 15 > "$logs/gpu_util-$(date +%H%M%S).csv" 2>&1 &
 util_pid=$!
-if [ "${MPS:-0}" = 1 ]; then
-  export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps_pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps_log
-  mkdir -p /tmp/mps_pipe /tmp/mps_log && nvidia-cuda-mps-control -d && echo "MPS on" | tee -a "$logs/card.txt"
-fi
+[ "${MPS:-0}" = 1 ] && mps_start && echo "MPS on" | tee -a "$logs/card.txt"
 pids=()
 left=$(( deadline - ($(date +%s) - start) ))
 for t in ${tasks//,/ }; do
@@ -55,7 +52,7 @@ for t in ${tasks//,/ }; do
 done
 wait "${pids[@]}"  # the sweeps only: a bare `wait` would also wait for the nvidia-smi logger
 kill $util_pid
-[ "${MPS:-0}" = 1 ] && echo quit | nvidia-cuda-mps-control
+[ "${MPS:-0}" = 1 ] && mps_stop
 echo "total wall_s=$(( $(date +%s) - start ))" | tee -a "$logs/walls.txt"
 cd "$work" && find . \( -name metrics.csv -o -name config.json -o -name summary.json -o -path './logs/*' \
   -o -path './report/*' \) -type f -size -4M -print0 | tar czf "$OUT/table3.tgz" --null -T -

@@ -36,6 +36,10 @@ class LearningHyperparams:
   """Initial entropy temperature; tuned automatically towards the target entropy -|A|."""
 
 
+PHYSICS_FIELDS = ("physics_iterations", "physics_ls_iterations")
+"""TrainConfig fields that change the task's MJX physics (None: the task's own)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
   """One training run (all its seeds)."""
@@ -133,11 +137,11 @@ class TrainConfig:
           f"got episode_length={self.episode_length}, steps_per_epoch={self.steps_per_epoch}")
     if self.warmup_steps is not None and not 0 <= self.warmup_steps <= self.steps:
       raise ValueError(f"warmup_steps must be in [0, steps={self.steps}], got {self.warmup_steps}")
-    for name in ("physics_iterations", "physics_ls_iterations"):
+    for name in PHYSICS_FIELDS:
       value = getattr(self, name)
       if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 1):
         raise ValueError(f"{name} must be an integer >= 1 or None (the task's own), got {value!r}")
-    if (self.physics_iterations, self.physics_ls_iterations) != (None, None):
+    if any(getattr(self, name) is not None for name in PHYSICS_FIELDS):
       from mqes_jax.envs import check_physics_task
 
       check_physics_task(self.task)

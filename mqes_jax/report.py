@@ -49,9 +49,9 @@ IQM_METHODS = ("trim", "fractional")
 IGNORED_CONFIG_FIELDS = frozenset({"seed", "seeds", "epochs_per_chunk", "overlap_evaluation", "out", "out_dir"})
 """Config fields that never distinguish cells: runs differing only in these are merged (seeds pooled)."""
 
+
 PHYSICS_FIELDS = ("physics_iterations", "physics_ls_iterations")
-"""Config fields that change the task's physics: a run that sets them is reported as a task of its own,
-``"hopper [physics_ls_iterations=4]"`` (compared with the paper's hopper row, and named so in every table)."""
+"""``mqes_jax.config.PHYSICS_FIELDS``, spelled here so that the report imports no JAX (a test keeps them equal)."""
 
 ALGO_ORDER = ("sac", "dsac", "oac", "doac", "mqes_g", "mqes_q")
 
@@ -463,7 +463,8 @@ def load_cells(root: str | os.PathLike, skip: Iterable[str | os.PathLike] = (),
 
 
 def _task_of(flat: dict) -> str:
-  """The task a run reports under: its task name, plus the physics settings it changed."""
+  """The task a run reports under: its task name, plus the physics settings it changed, e.g.
+  ``"hopper [physics_ls_iterations=4]"`` (compared with the paper's hopper row, named so in every table)."""
   changed = [f"{k}={_value_text(flat[k])}" for k in PHYSICS_FIELDS if flat.get(k) not in (None, "", "None")]
   return flat["task"] + (f" [{', '.join(changed)}]" if changed else "")
 

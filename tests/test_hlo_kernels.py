@@ -10,7 +10,7 @@ from benchmarks import hlo_kernels
 def _counts(fn, *args, unknown_trips=1):
   text = jax.jit(fn).lower(*args).compile().as_text()
   comps, entry = hlo_kernels.parse(text)
-  counter = hlo_kernels.Counter_(comps, unknown_trips)
+  counter = hlo_kernels.KernelCounter(comps, unknown_trips)
   return counter.kernels(entry), counter.loops
 
 

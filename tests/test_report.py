@@ -471,3 +471,6 @@ def test_changed_physics_is_reported_as_a_task_of_its_own(tmp_path):
   verdicts = {(o["task"], o["claim"]): o["verdict"] for o in rp.orderings(result["cells"], reps=200)}
   assert verdicts[(variant, "mqes_g >= dsac")] == verdicts[("hopper", "mqes_g >= dsac")] == "supports"
   assert variant in Path(result["results_md"]).read_text()
+  from mqes_jax.config import PHYSICS_FIELDS
+
+  assert rp.PHYSICS_FIELDS == PHYSICS_FIELDS
