@@ -3,7 +3,8 @@
 #
 #   bash experiments/gpu_table3.sh TASKS ["GROUP GROUP ..."]   (TASKS comma separated; each GROUP is a
 #        comma-separated list of algorithms run as one program with --share-programs; default
-#        "sac dsac,mqes_g,mqes_q": two programs per task, the second holding 3 algorithms x 5 seeds)
+#        "sac,dsac,mqes_g,mqes_q": one program per task, 4 algorithms x 5 seeds as 20 members, so
+#        one batched physics call per step serves all of them)
 #   env: SEEDS (5), DEADLINE_S (540: every run is stopped this many seconds after the start, so its
 #        finished epochs come back within the device's 600 s per call), XLA_FLAGS (passed through),
 #        SETTINGS ("--set overlap_evaluation=true": evaluation stepped alongside training, the same
@@ -25,7 +26,7 @@ set -u
 start=$(date +%s)
 source benchmarks/device_setup.sh || exit 1
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
-tasks=$1; groups=${2:-"sac dsac,mqes_g,mqes_q"}; seeds=${SEEDS:-5}; deadline=${DEADLINE_S:-540}
+tasks=$1; groups=${2:-"sac,dsac,mqes_g,mqes_q"}; seeds=${SEEDS:-5}; deadline=${DEADLINE_S:-540}
 settings=${SETTINGS:-"--set overlap_evaluation=true"}; checkpoint_s=${CHECKPOINT_S:-120}
 work=$PWD/.table3_work; logs=$work/logs; mkdir -p "$work" "$logs"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$logs/card.txt"

@@ -21,7 +21,7 @@ from flax import struct
 from mqes_jax.algorithms import ALGORITHMS, get_algorithm
 from mqes_jax.behaviour import make_behaviour_policy
 from mqes_jax.exploration import ExplorationSettings
-from mqes_jax.networks import make_networks, squashed_sample
+from mqes_jax.networks import make_networks, slice_outputs, squashed_sample
 
 
 @struct.dataclass
@@ -144,5 +144,10 @@ def load_params(run_dir, seed: int | None = None, point: dict | None = None) -> 
   config = dataclasses.replace(
       config, algo=member.get(GRID_ALGO, config.algo),
       exploration=config.exploration.replace(**{k: v for k, v in member.items() if where.get(k) == "exploration"}))
+  critic = pick(params["critic"])
+  if get_algorithm(config.algo).critic == "scalar" and trainer.networks.num_outputs > 1:
+    # a scalar member of a quantile program: its critic is output 0 of the padded head
+    scalar = make_networks(trainer.task.obs_size, trainer.task.action_size, config.hidden_sizes, 1)
+    critic = slice_outputs(critic, jax.eval_shape(scalar.critic_init, jax.random.key(0)))
   return acting_params_from_state(config, trainer.task.obs_size, trainer.task.action_size,
-                                  pick(params["actor"]), pick(params["critic"]))
+                                  pick(params["actor"]), critic)

@@ -82,6 +82,18 @@ def make_networks(obs_size: int, action_size: int, hidden_sizes: Sequence[int], 
   )
 
 
+def pad_outputs(params, like):
+  """Scalar-critic parameters zero-padded to the shapes of ``like`` (a critic with more outputs):
+  output 0 of the padded critic is the scalar critic's value, and the zero columns get no gradient
+  where only output 0 is used, so they stay zero (a scalar member of a quantile program)."""
+  return jax.tree.map(lambda s, q: jnp.pad(s, [(0, b - a) for a, b in zip(s.shape, q.shape)]), params, like)
+
+
+def slice_outputs(params, like):
+  """The inverse of ``pad_outputs``: the leading part of each leaf, in the shapes of ``like``."""
+  return jax.tree.map(lambda q, s: q[tuple(slice(0, d) for d in s.shape)], params, like)
+
+
 def quantile_midpoints(n: int) -> jax.Array:
   return (2 * jnp.arange(n, dtype=jnp.float32) + 1) / (2 * n)
 

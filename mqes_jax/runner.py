@@ -53,8 +53,8 @@ def traced_field_names() -> dict[str, str]:
   return names
 
 
-# A grid may also vary "algo" among algorithms that train the same critic as ``config.algo``:
-# their members share the program and differ in the behaviour policy (``SeedState.behaviour_index``).
+# A grid may also vary "algo": its members share the program and differ in the behaviour policy and
+# the critic's losses (``SeedState.behaviour_index``; scalar critics as output 0 of quantile ones).
 GRID_ALGO = "algo"
 
 
@@ -241,9 +241,9 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
   stop_at: a wall-clock deadline (``time.time()``): the run stops, checkpointed, after the last
     chunk that its measured chunk time says will finish before it (resume later continues).
   grid: points of traced hyperparameters (e.g. [{"exploration_ratio": 0.4}, ...]); every point
-    x every seed is one member of the same vmapped program. A point may set "algo" to an
-    algorithm with config.algo's critic kind: e.g. [{"algo": "dsac"}, {"algo": "mqes_g"},
-    {"algo": "mqes_q"}] runs the three as members of one program (metrics rows carry "algo").
+    x every seed is one member of the same vmapped program. A point may set "algo": e.g.
+    [{"algo": "sac"}, {"algo": "dsac"}, {"algo": "mqes_g"}] runs the three as members of one
+    program (metrics rows carry "algo").
   """
   from mqes_jax import checkpoint
 

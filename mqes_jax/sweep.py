@@ -25,10 +25,10 @@ File format (TOML)::
     [grid]                      # traced settings: the cartesian product runs inside each cell
     exploration_ratio = [0.2, 0.4, 0.8]
 
-    share_programs = true       # optional: per task, algorithms that train the same critic
-                                # (e.g. dsac, mqes_g, mqes_q) run as members of one program, in
-                                # OUT/<task>/dsac+mqes_g+mqes_q: one compile instead of three and
-                                # more env steps/s in aggregate (see the README's measurement)
+    share_programs = true       # optional: per task, all algorithms run as members of one program,
+                                # in OUT/<task>/sac+dsac+mqes_g+mqes_q: one compile instead of four,
+                                # and on a GPU one batched physics call per step for all of them
+                                # (see the README's measurements)
 """
 
 from __future__ import annotations
@@ -134,13 +134,9 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
 
 
 def _program_groups(algos: list[str]) -> list[list[str]]:
-  """Algorithms grouped by the critic they train, in the order first listed."""
-  from mqes_jax.algorithms import get_algorithm
-
-  groups: dict[str, list[str]] = {}
-  for a in algos:
-    groups.setdefault(get_algorithm(a).critic, []).append(a)
-  return list(groups.values())
+  """share_programs: every algorithm of a task in one program (a scalar-critic algorithm's members
+  hold their critic as output 0 of the program's quantile critic; see ``train.program_critic``)."""
+  return [list(algos)]
 
 
 def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s: float | None = 300.0,
@@ -187,7 +183,7 @@ def add_arguments(parser) -> None:
   parser.add_argument("--algos", default=None, help="comma-separated subset of algorithms")
   parser.add_argument("--checkpoint-every", type=float, default=300.0, help="seconds between checkpoints")
   parser.add_argument("--share-programs", action="store_true",
-                      help="run algorithms that train the same critic as members of one program per task "
+                      help="run all algorithms of a task as members of one program "
                            "(as the file's share_programs = true)")
   parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", dest="settings",
                       help="a `mqes-jax train` setting for every cell, over the file's (TOML value, repeatable), "

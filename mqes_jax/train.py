@@ -23,12 +23,12 @@ import optax
 from flax import struct
 
 from mqes_jax import losses, replay_buffer
-from mqes_jax.algorithms import ALGORITHMS, get_algorithm
+from mqes_jax.algorithms import get_algorithm
 from mqes_jax.behaviour import make_behaviour_policy
 from mqes_jax.config import TrainConfig
 from mqes_jax.envs import EpisodeState, Task, Transition, make_task
 from mqes_jax.envs.time_limit import canonical
-from mqes_jax.networks import Networks, make_networks, sample_tanh_gaussian, squashed_sample
+from mqes_jax.networks import Networks, make_networks, pad_outputs, sample_tanh_gaussian, squashed_sample
 
 
 @struct.dataclass
@@ -92,7 +92,7 @@ class Trainer(NamedTuple):
   temperature on a sampled batch, the function ``run_epoch`` steps with (exposed for benchmarks)."""
   transition_spec: Transition
   behaviour_algos: tuple[str, ...]
-  """Algorithms whose behaviour policies members may use (one critic kind; default: config.algo)."""
+  """Algorithms whose behaviour policies and losses members may use (default: config.algo)."""
 
 
 UPDATE_METRICS = ("critic_loss", "actor_loss", "alpha", "entropy", "q_mean")
@@ -136,31 +136,40 @@ def _with_eval_return(metrics, eval_return):
 
 
 def check_behaviour_algos(algo: str, behaviour_algos) -> tuple[str, ...]:
-  """Algorithms that may share one program with ``algo``: those that train the same critic."""
+  """The algorithms whose members one program runs (default: ``algo`` alone), checked."""
   names = tuple(behaviour_algos or (algo,))
-  critic = get_algorithm(algo).critic
   for name in names:
-    if get_algorithm(name).critic != critic:
-      same = [a for a, v in ALGORITHMS.items() if v.critic == critic]
-      raise ValueError(f"algorithm {name!r} trains {get_algorithm(name).critic} critics and cannot share a program "
-                       f"with {algo!r} ({critic} critics); valid: {', '.join(same)}")
+    get_algorithm(name)
   if len(set(names)) != len(names):
     raise ValueError(f"behaviour algorithms repeat: {names}")
   return names
 
 
+def program_critic(algo: str, behaviour_algos=None) -> str:
+  """The critic a program's networks have: quantile if any member trains quantile critics.
+  Members of scalar-critic algorithms (sac, oac) in such a program use output 0 alone (their
+  parameters are a scalar critic's, zero-padded: ``pad_outputs``)."""
+  kinds = {get_algorithm(a).critic for a in check_behaviour_algos(algo, behaviour_algos)}
+  return "quantile" if "quantile" in kinds else "scalar"
+
+
 def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=None) -> Trainer:
   """The training functions of ``config``. ``behaviour_algos`` (default ``(config.algo,)``): the
   algorithms members of one program may explore with, chosen per member by ``behaviour_index``;
-  all train ``config.algo``'s critic kind (e.g. dsac, mqes_g and mqes_q in one program)."""
+  each trains its own critic's losses (e.g. sac, dsac, mqes_g and mqes_q in one program: sac's
+  members train a scalar critic held as output 0 of the program's quantile critic)."""
   config.validate()
   behaviour_algos = check_behaviour_algos(config.algo, behaviour_algos)
-  algo = get_algorithm(config.algo)
+  critic = program_critic(config.algo, behaviour_algos)
   task = task or make_task(config.task, config.episode_length, config.physics_iterations,
                            config.physics_ls_iterations)
-  num_outputs = config.num_quantiles if algo.critic == "quantile" else 1
+  num_outputs = config.num_quantiles if critic == "quantile" else 1
   nets = make_networks(task.obs_size, task.action_size, config.hidden_sizes, num_outputs)
-  critic_loss_fn = losses.quantile_critic_loss if algo.critic == "quantile" else losses.scalar_critic_loss
+  # Which behaviour_index values are scalar-critic members of a quantile program (None: none are).
+  scalar_members = [get_algorithm(a).critic == "scalar" for a in behaviour_algos]
+  mixed = critic == "quantile" and any(scalar_members)
+  scalar_members = jnp.asarray(scalar_members) if mixed else None
+  scalar_nets = make_networks(task.obs_size, task.action_size, config.hidden_sizes, 1) if mixed else None
   policies = [make_behaviour_policy(get_algorithm(a), nets, config.exploration) for a in behaviour_algos]
   target_entropy = -float(task.action_size)
   optimiser = _adam()
@@ -180,6 +189,10 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
     k_actor, k_critic, k_env, k_loop = jax.random.split(key, 4)
     actor_params = nets.actor_init(k_actor)
     critic_params = nets.critic_init(k_critic)
+    if mixed:  # a scalar member starts from the scalar critic its own run would (same key), padded
+      padded = pad_outputs(scalar_nets.critic_init(k_critic), critic_params)
+      is_scalar = scalar_members[behaviour_index]
+      critic_params = jax.tree.map(lambda a, b: jnp.where(is_scalar, a, b), padded, critic_params)
     log_alpha = jnp.log(learning.initial_alpha)
     return SeedState(
         actor_params=actor_params,
@@ -205,13 +218,27 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
     k_next, k_actor = jax.random.split(key)
     alpha = jnp.exp(state.log_alpha)
 
+    if mixed:
+      is_scalar = scalar_members[state.behaviour_index]
+
+      def critic_values(params, obs, action):  # a scalar member's output 0, broadcast over the N outputs
+        values = nets.critic_apply(params, obs, action)
+        return jnp.where(is_scalar, jnp.broadcast_to(values[..., :1], values.shape), values)
+
+      def critic_loss_fn(values, target, kappa):
+        return jnp.where(is_scalar, losses.scalar_critic_loss(values, target),
+                         losses.quantile_critic_loss(values, target, kappa))
+    else:
+      critic_values = nets.critic_apply
+      critic_loss_fn = losses.quantile_critic_loss if critic == "quantile" else losses.scalar_critic_loss
+
     def critic_objective(critic_params):
       mu, sigma = nets.actor_apply(state.actor_params, batch.next_obs)
       next_action, next_log_prob = sample_tanh_gaussian(k_next, mu, sigma)
-      next_values = nets.critic_apply(state.target_critic_params, batch.next_obs, next_action)
+      next_values = critic_values(state.target_critic_params, batch.next_obs, next_action)
       target = jax.vmap(losses.soft_target, in_axes=(0, 0, 0, 0, None, None))(
           next_values, next_log_prob, batch.reward, batch.terminated, hp.gamma, alpha)
-      values = nets.critic_apply(critic_params, batch.obs, batch.action)
+      values = critic_values(critic_params, batch.obs, batch.action)
       loss = jax.vmap(critic_loss_fn, in_axes=(0, 0, None))(values, target, hp.huber_kappa)
       return jnp.mean(loss), jnp.mean(values)
 
@@ -222,7 +249,7 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
     def actor_objective(actor_params):
       mu, sigma = nets.actor_apply(actor_params, batch.obs)
       action, log_prob = sample_tanh_gaussian(k_actor, mu, sigma)
-      values = nets.critic_apply(critic_params, batch.obs, action)
+      values = critic_values(critic_params, batch.obs, action)
       return jnp.mean(jax.vmap(losses.actor_loss, in_axes=(0, 0, None))(values, log_prob, alpha)), log_prob
 
     (actor_loss, log_prob), grads = jax.value_and_grad(actor_objective, has_aux=True)(state.actor_params)

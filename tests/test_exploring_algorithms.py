@@ -144,10 +144,38 @@ def test_algorithms_as_members_of_one_program_match_their_own_runs(runs, tmp_pat
   assert (tmp_path / "resumed" / "metrics.csv").read_text() == (tmp_path / "merged" / "metrics.csv").read_text()
 
 
-def test_algorithms_with_other_critics_cannot_share_a_program():
+def test_scalar_critic_algorithms_as_members_of_a_quantile_program_match_their_own_runs(runs, tmp_path):
+  # oac (scalar critics, and a shift along their gradient) first, as a sweep lists sac first: the
+  # program's critic is still quantile; the oac member trains output 0 of it (its other outputs are
+  # zero and stay zero) and must follow its own run; the mqes_g member its own.
+  grid = [{"algo": "oac"}, {"algo": "mqes_g"}]
+  merged = train_run(dataclasses.replace(BASE, algo="oac"), tmp_path / "mixed", progress=False, grid=grid)
+  assert merged["trainer"].networks.num_outputs == BASE.num_quantiles
+  for algo in ("oac", "mqes_g"):
+    alone = runs[algo][1]["rows"]
+    for seed in (0, 1):
+      a = [r for r in merged["rows"] if r["algo"] == algo and r["seed"] == seed]
+      b = [r for r in alone if r["seed"] == seed]
+      assert len(a) == len(b) == BASE.num_epochs
+      for k in ("eval_return", "train_return", "critic_loss", "actor_loss", "q_mean", "shift_sigma_norm"):
+        np.testing.assert_allclose([r[k] for r in a], [r[k] for r in b], rtol=1e-4, atol=1e-4, err_msg=(algo, k))
+  head = jax.tree.leaves(merged["states"].critic_params)  # the oac members: columns 1.. of the head are zero
+  assert any(leaf.shape[-1] == BASE.num_quantiles and np.all(leaf[:2, ..., 1:] == 0) and np.any(leaf[2:, ..., 1:] != 0)
+             for leaf in head)
+  # its acting params are a scalar critic's, close to its own run's
+  p = mqes_jax.load_params(tmp_path / "mixed", seed=1, point={"algo": "oac"})
+  own = mqes_jax.load_params(runs["oac"][0], seed=1)
+  assert p.algo == "oac" and p.num_outputs == 1
+  jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-3), p.critic, own.critic)
+  obs = jnp.ones(p.obs_size)
+  np.testing.assert_allclose(mqes_jax.behaviour_action(p, obs, jax.random.key(1)),
+                             mqes_jax.behaviour_action(own, obs, jax.random.key(1)), atol=1e-3)
+
+
+def test_grid_algo_must_be_set_everywhere_or_nowhere():
   from mqes_jax.runner import grid_members
 
-  with pytest.raises(ValueError, match="scalar critics and cannot share a program with 'dsac'.*valid: dsac, doac"):
-    grid_members(dataclasses.replace(BASE, algo="dsac"), [{"algo": "sac"}, {"algo": "mqes_g"}])
   with pytest.raises(ValueError, match="every grid point or in none"):
     grid_members(dataclasses.replace(BASE, algo="dsac"), [{"algo": "dsac"}, {"exploration_ratio": 0.4}])
+  with pytest.raises(ValueError, match="unknown algorithm 'sacc'"):
+    grid_members(dataclasses.replace(BASE, algo="dsac"), [{"algo": "sacc"}, {"algo": "dsac"}])

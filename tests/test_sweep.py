@@ -80,20 +80,21 @@ def test_bad_sweep_files_are_refused_before_compiling(tmp_path):
     load_sweep(f)
 
 
-def test_share_programs_groups_algorithms_by_critic(tmp_path):
+def test_share_programs_runs_all_algorithms_of_a_task_in_one_program(tmp_path):
   f = tmp_path / "shared.toml"
   f.write_text('tasks = ["point_mass", "hopper"]\nalgos = ["sac", "dsac", "mqes_g", "oac", "mqes_q"]\n'
                'share_programs = true\n[grid]\nbeta = [1.0, 1.6]\n')
   sweep = load_sweep(f)
   names = [c.name for c in sweep.cells]
-  assert names == ["point_mass/sac+oac", "point_mass/dsac+mqes_g+mqes_q", "hopper/sac+oac", "hopper/dsac+mqes_g+mqes_q"]
-  cell = sweep.cells[1]
-  assert cell.config.algo == "dsac"
-  assert list(cell.grid) == [{"beta": b, "algo": a} for b in (1.0, 1.6) for a in ("dsac", "mqes_g", "mqes_q")]
+  assert names == ["point_mass/sac+dsac+mqes_g+oac+mqes_q", "hopper/sac+dsac+mqes_g+oac+mqes_q"]
+  cell = sweep.cells[0]
+  assert cell.config.algo == "sac"
+  algos = ("sac", "dsac", "mqes_g", "oac", "mqes_q")
+  assert list(cell.grid) == [{"beta": b, "algo": a} for b in (1.0, 1.6) for a in algos]
   # without the option: one cell per algorithm, as before
   f.write_text('tasks = ["point_mass"]\nalgos = ["sac", "dsac"]\n')
   assert [c.name for c in load_sweep(f).cells] == ["point_mass/sac", "point_mass/dsac"]
-  assert [c.name for c in load_sweep(f, {"share_programs": True}).cells] == ["point_mass/sac", "point_mass/dsac"]
+  assert [c.name for c in load_sweep(f, {"share_programs": True}).cells] == ["point_mass/sac+dsac"]
   f.write_text('tasks = ["point_mass"]\nalgos = ["dsac", "mqes_g"]\nshare_programs = true\n'
                '[algo.mqes_g]\nnum_samples = 4\n')
   with pytest.raises(ValueError, match="share a program.*settings differ"):
