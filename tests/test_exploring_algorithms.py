@@ -106,6 +106,19 @@ def test_mqes_action_refuses_scalar_critics(runs):
     mqes_jax.mqes_action(params, jnp.zeros(params.obs_size), jax.random.key(0))
 
 
+def _assert_members_follow_own_runs(merged, runs, algos, keys):
+  """Each member of the merged run follows its algorithm's own run (to float precision: the batched
+  program rounds differently)."""
+  for algo in algos:
+    alone = runs[algo][1]["rows"]
+    for seed in (0, 1):
+      a = [r for r in merged["rows"] if r["algo"] == algo and r["seed"] == seed]
+      b = [r for r in alone if r["seed"] == seed]
+      assert len(a) == len(b) == BASE.num_epochs
+      for k in keys:
+        np.testing.assert_allclose([r[k] for r in a], [r[k] for r in b], rtol=1e-4, atol=1e-4, err_msg=(algo, k))
+
+
 def test_algorithms_as_members_of_one_program_match_their_own_runs(runs, tmp_path):
   # dsac, mqes_g and mqes_q train the same critics: one program runs them as members (a grid over
   # "algo"); each member must follow its own algorithm (to float precision: the batched program
@@ -116,14 +129,8 @@ def test_algorithms_as_members_of_one_program_match_their_own_runs(runs, tmp_pat
   merged = train_run(dataclasses.replace(BASE, algo="dsac"), tmp_path / "merged", progress=False, grid=grid)
   assert merged["trainer"].behaviour_algos == ("mqes_g", "dsac", "mqes_q")
   np.testing.assert_array_equal(merged["states"].behaviour_index, [0, 0, 1, 1, 2, 2])
-  for algo in ("mqes_g", "mqes_q"):
-    alone = runs[algo][1]["rows"]
-    for seed in (0, 1):
-      a = [r for r in merged["rows"] if r["algo"] == algo and r["seed"] == seed]
-      b = [r for r in alone if r["seed"] == seed]
-      assert len(a) == len(b) == BASE.num_epochs
-      for k in ("eval_return", "train_return", "critic_loss", "shift_sigma_norm", "phi"):
-        np.testing.assert_allclose([r[k] for r in a], [r[k] for r in b], rtol=1e-4, atol=1e-4, err_msg=(algo, k))
+  _assert_members_follow_own_runs(merged, runs, ("mqes_g", "mqes_q"),
+                                  ("eval_return", "train_return", "critic_loss", "shift_sigma_norm", "phi"))
   dsac_rows = [r for r in merged["rows"] if r["algo"] == "dsac"]
   assert all(r["shift_sigma_norm"] != r["shift_sigma_norm"] for r in dsac_rows)  # no shift: NaN diagnostics
   cells = report.load_cells(tmp_path / "merged")
@@ -151,14 +158,8 @@ def test_scalar_critic_algorithms_as_members_of_a_quantile_program_match_their_o
   grid = [{"algo": "oac"}, {"algo": "mqes_g"}]
   merged = train_run(dataclasses.replace(BASE, algo="oac"), tmp_path / "mixed", progress=False, grid=grid)
   assert merged["trainer"].networks.num_outputs == BASE.num_quantiles
-  for algo in ("oac", "mqes_g"):
-    alone = runs[algo][1]["rows"]
-    for seed in (0, 1):
-      a = [r for r in merged["rows"] if r["algo"] == algo and r["seed"] == seed]
-      b = [r for r in alone if r["seed"] == seed]
-      assert len(a) == len(b) == BASE.num_epochs
-      for k in ("eval_return", "train_return", "critic_loss", "actor_loss", "q_mean", "shift_sigma_norm"):
-        np.testing.assert_allclose([r[k] for r in a], [r[k] for r in b], rtol=1e-4, atol=1e-4, err_msg=(algo, k))
+  _assert_members_follow_own_runs(merged, runs, ("oac", "mqes_g"),
+                                  ("eval_return", "train_return", "critic_loss", "actor_loss", "q_mean", "shift_sigma_norm"))
   head = jax.tree.leaves(merged["states"].critic_params)  # the oac members: columns 1.. of the head are zero
   assert any(leaf.shape[-1] == BASE.num_quantiles and np.all(leaf[:2, ..., 1:] == 0) and np.any(leaf[2:, ..., 1:] != 0)
              for leaf in head)
