@@ -1,14 +1,23 @@
-"""One program for dsac + mqes_g + mqes_q (members chosen by a traced index) against mqes_g alone,
-on ant, 1 seed each, 1000 steps (300 warm-up), evaluation every epoch. Prints compile and run
-times. Run from the repository root: ``JAX_COMPILATION_CACHE_DIR= python benchmarks/shared_program_cpu.py``.
+"""Algorithms as members of one program (chosen by a traced index) against runs of their own, on
+ant, 1 seed each, 1000 steps (300 warm-up), evaluation every epoch. Prints compile and run times.
+Run from the repository root: ``JAX_COMPILATION_CACHE_DIR= python benchmarks/shared_program_cpu.py [NAME ...]``
+(NAMES: merged3 = dsac+mqes_g+mqes_q, merged4 = sac+dsac+mqes_g+mqes_q, mqes_g, sac; default all).
 """
 import dataclasses
+import sys
 
 from mqes_jax.config import TrainConfig
 from mqes_jax.runner import train_run
+
+RUNS = {
+    "merged3": ("dsac", [{"algo": "dsac"}, {"algo": "mqes_g"}, {"algo": "mqes_q"}]),
+    "merged4": ("sac", [{"algo": "sac"}, {"algo": "dsac"}, {"algo": "mqes_g"}, {"algo": "mqes_q"}]),
+    "mqes_g": ("mqes_g", None),
+    "sac": ("sac", None),
+}
 cfg = TrainConfig(task="ant", algo="dsac", steps=1000, warmup_steps=300, seeds=1, epochs_per_chunk=1)
-for name, algo, grid in [("merged", "dsac", [{"algo": "dsac"}, {"algo": "mqes_g"}, {"algo": "mqes_q"}]),
-                         ("mqes_g", "mqes_g", None)]:
+for name in sys.argv[1:] or RUNS:
+  algo, grid = RUNS[name]
   r = train_run(dataclasses.replace(cfg, algo=algo), f"/tmp/mb/{name}", progress=False, resume=False, grid=grid,
                 checkpoint_every_s=None, log=lambda m: None)
   s = r["summary"]
