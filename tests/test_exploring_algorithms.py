@@ -163,6 +163,9 @@ def test_scalar_critic_algorithms_as_members_of_a_quantile_program_match_their_o
   head = jax.tree.leaves(merged["states"].critic_params)  # the oac members: columns 1.. of the head are zero
   assert any(leaf.shape[-1] == BASE.num_quantiles and np.all(leaf[:2, ..., 1:] == 0) and np.any(leaf[2:, ..., 1:] != 0)
              for leaf in head)
+  from mqes_jax import report
+  assert sorted((c.task, c.algo) for c in report.load_cells(tmp_path / "mixed")) == [("point_mass", "mqes_g"),
+                                                                                     ("point_mass", "oac")]
   # its acting params are a scalar critic's, close to its own run's
   p = mqes_jax.load_params(tmp_path / "mixed", seed=1, point={"algo": "oac"})
   own = mqes_jax.load_params(runs["oac"][0], seed=1)
