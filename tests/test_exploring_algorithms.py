@@ -153,19 +153,22 @@ def test_algorithms_as_members_of_one_program_match_their_own_runs(runs, tmp_pat
 
 def test_scalar_critic_algorithms_as_members_of_a_quantile_program_match_their_own_runs(runs, tmp_path):
   # oac (scalar critics, and a shift along their gradient) first, as a sweep lists sac first: the
-  # program's critic is still quantile; the oac member trains output 0 of it (its other outputs are
-  # zero and stay zero) and must follow its own run; the mqes_g member its own.
-  grid = [{"algo": "oac"}, {"algo": "mqes_g"}]
+  # program's critic is still quantile; the oac and sac members train output 0 of it (their other
+  # outputs are zero and stay zero) and must follow their own runs; the mqes_g member its own.
+  runs = {**runs, "sac": (None, train_run(dataclasses.replace(BASE, algo="sac"), tmp_path / "sac", progress=False))}
+  grid = [{"algo": "oac"}, {"algo": "mqes_g"}, {"algo": "sac"}]
   merged = train_run(dataclasses.replace(BASE, algo="oac"), tmp_path / "mixed", progress=False, grid=grid)
   assert merged["trainer"].networks.num_outputs == BASE.num_quantiles
-  _assert_members_follow_own_runs(merged, runs, ("oac", "mqes_g"),
-                                  ("eval_return", "train_return", "critic_loss", "actor_loss", "q_mean", "shift_sigma_norm"))
-  head = jax.tree.leaves(merged["states"].critic_params)  # the oac members: columns 1.. of the head are zero
-  assert any(leaf.shape[-1] == BASE.num_quantiles and np.all(leaf[:2, ..., 1:] == 0) and np.any(leaf[2:, ..., 1:] != 0)
-             for leaf in head)
+  keys = ("eval_return", "train_return", "critic_loss", "actor_loss", "q_mean", "alpha")
+  _assert_members_follow_own_runs(merged, runs, ("sac",), keys)  # a sac run logs no shift diagnostics
+  _assert_members_follow_own_runs(merged, runs, ("oac", "mqes_g"), (*keys, "shift_sigma_norm"))
+  head = jax.tree.leaves(merged["states"].critic_params)  # oac and sac members: columns 1.. of the head are zero
+  scalar = np.asarray([0, 1, 4, 5])
+  assert any(leaf.shape[-1] == BASE.num_quantiles and np.all(leaf[scalar, ..., 1:] == 0)
+             and np.any(leaf[2:4, ..., 1:] != 0) for leaf in head)
   from mqes_jax import report
-  assert sorted((c.task, c.algo) for c in report.load_cells(tmp_path / "mixed")) == [("point_mass", "mqes_g"),
-                                                                                     ("point_mass", "oac")]
+  assert sorted((c.task, c.algo) for c in report.load_cells(tmp_path / "mixed")) == [
+      ("point_mass", a) for a in ("mqes_g", "oac", "sac")]
   # its acting params are a scalar critic's, close to its own run's
   p = mqes_jax.load_params(tmp_path / "mixed", seed=1, point={"algo": "oac"})
   own = mqes_jax.load_params(runs["oac"][0], seed=1)
