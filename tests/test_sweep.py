@@ -186,8 +186,12 @@ def test_deadline_stops_after_a_whole_chunk_checkpointed_and_resumes_bit_exact(u
   readings = []
   fake_time = lambda: (readings.append(1), 0.0 if len(readings) == 1 else 1e9)[1]
   monkeypatch.setattr(runner, "time", types.SimpleNamespace(time=fake_time, perf_counter=real_time.perf_counter))
-  first = train_run(CFG, tmp_path, progress=False, stop_at=100.0)
+  logs = []
+  first = train_run(CFG, tmp_path, progress=False, stop_at=100.0, log=logs.append)
   assert first["summary"] is None and len(first["rows"]) == CFG.chunk_epochs * CFG.seeds
+  # without a progress bar the log keeps each chunk's time per sequential step (device runs' logs)
+  assert [line.split(":")[0] for line in logs if "ms per step" in line] == [
+      f"epochs 0-{CFG.chunk_epochs}" + (" (warm-up)" if CFG.chunk_epochs <= CFG.warmup_epochs else "")]
   assert checkpoint.latest_epoch(tmp_path) == CFG.chunk_epochs
   monkeypatch.undo()
   train_run(CFG, tmp_path, progress=False)
