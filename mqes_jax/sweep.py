@@ -106,7 +106,8 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
   share = spec.get("share_programs", False)
   if not isinstance(share, bool):
     raise ValueError(f"{path}: share_programs must be true or false, got {share!r}")
-  groups = _program_groups(algos) if share else [[a] for a in algos]
+  # share_programs: every algorithm of a task in one program (see train.make_trainer)
+  groups = [list(algos)] if share else [[a] for a in algos]
 
   def algo_settings(group):
     settings = [spec.get("algo", {}).get(a, {}) for a in group]
@@ -131,12 +132,6 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
     if cell.grid:
       grid_members(cell.config, cell.grid)
   return Sweep(name=name, out=Path(spec.get("out", f"runs/{name}")), cells=tuple(cells))
-
-
-def _program_groups(algos: list[str]) -> list[list[str]]:
-  """share_programs: every algorithm of a task in one program (a scalar-critic algorithm's members
-  hold their critic as output 0 of the program's quantile critic; see ``train.program_critic``)."""
-  return [list(algos)]
 
 
 def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s: float | None = 300.0,

@@ -145,14 +145,6 @@ def check_behaviour_algos(algo: str, behaviour_algos) -> tuple[str, ...]:
   return names
 
 
-def program_critic(algo: str, behaviour_algos=None) -> str:
-  """The critic a program's networks have: quantile if any member trains quantile critics.
-  Members of scalar-critic algorithms (sac, oac) in such a program use output 0 alone (their
-  parameters are a scalar critic's, zero-padded: ``pad_outputs``)."""
-  kinds = {get_algorithm(a).critic for a in check_behaviour_algos(algo, behaviour_algos)}
-  return "quantile" if "quantile" in kinds else "scalar"
-
-
 def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=None) -> Trainer:
   """The training functions of ``config``. ``behaviour_algos`` (default ``(config.algo,)``): the
   algorithms members of one program may explore with, chosen per member by ``behaviour_index``;
@@ -160,15 +152,17 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
   members train a scalar critic held as output 0 of the program's quantile critic)."""
   config.validate()
   behaviour_algos = check_behaviour_algos(config.algo, behaviour_algos)
-  critic = program_critic(config.algo, behaviour_algos)
+  # The program's critic is quantile if any member's is. A scalar-critic member (sac, oac) of such a
+  # program ("mixed") holds its critic as output 0: a scalar critic's parameters, zero-padded.
+  kinds = [get_algorithm(a).critic for a in behaviour_algos]
+  critic = "quantile" if "quantile" in kinds else "scalar"
+  mixed = len(set(kinds)) > 1
   task = task or make_task(config.task, config.episode_length, config.physics_iterations,
                            config.physics_ls_iterations)
   num_outputs = config.num_quantiles if critic == "quantile" else 1
   nets = make_networks(task.obs_size, task.action_size, config.hidden_sizes, num_outputs)
-  # Which behaviour_index values are scalar-critic members of a quantile program (None: none are).
-  scalar_members = [get_algorithm(a).critic == "scalar" for a in behaviour_algos]
-  mixed = critic == "quantile" and any(scalar_members)
-  scalar_members = jnp.asarray(scalar_members) if mixed else None
+  # indexed by behaviour_index: which members train scalar critics
+  scalar_members = jnp.asarray([k == "scalar" for k in kinds]) if mixed else None
   scalar_nets = make_networks(task.obs_size, task.action_size, config.hidden_sizes, 1) if mixed else None
   policies = [make_behaviour_policy(get_algorithm(a), nets, config.exploration) for a in behaviour_algos]
   target_entropy = -float(task.action_size)
