@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # What decides whether a Table 3 cell fits the device's time (device tool, one call of ~9 min):
-# the 20-member program's time per sequential step on ant (the sweep's per-chunk log lines), and the
+# the time per sequential step of the 40-member ant+sparse_ant program (per-chunk log lines), and the
 # MJX step at the batch sizes a one-task (220 = 20 members x 11 environments) or two-task (440)
 # program calls, with each task's own solver settings and with the line-search cap.
 #
@@ -13,7 +13,7 @@ export XLA_PYTHON_CLIENT_PREALLOCATE=false
 out=${OUT:-/tmp}; log=$out/probe.txt; work=/tmp/probe; mkdir -p "$work"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$log"
 s=$(date +%s)
-timeout "${SWEEP_S:-180}" python3 -m mqes_jax.cli sweep experiments/table3.toml --tasks ant --share-programs \
+timeout "${SWEEP_S:-180}" python3 -m mqes_jax.cli sweep experiments/table3.toml --tasks ant,sparse_ant --share-programs \
   --steps 20000 --set warmup_steps=2500 --set overlap_evaluation=true --set epochs_per_chunk=10 \
   --out "$work/sweep" --no-progress --checkpoint-every 100000 > "$work/sweep.log" 2>&1
 echo "ant sweep rc=$? wall_s=$(( $(date +%s) - s ))" | tee -a "$log"

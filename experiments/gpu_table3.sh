@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
-# Table 3 cells on one GPU (device tool): per task, one process per group of algorithms, all at once.
+# Table 3 cells on one GPU (device tool): one sweep process per group of algorithms, all at once.
 #
 #   bash experiments/gpu_table3.sh TASKS ["GROUP GROUP ..."]   (TASKS comma separated; each GROUP is a
 #        comma-separated list of algorithms run as one program with --share-programs; default
 #        "sac,dsac,mqes_g,mqes_q": one program per task, 4 algorithms x 5 seeds as 20 members, so
-#        one batched physics call per step serves all of them)
+#        one batched physics call per step serves all of them. A task and its sparse variant, e.g.
+#        "ant,sparse_ant", are one program of 40 members: they step the same model. The tasks'
+#        programs run one after another: programs at once take turns on the card anyway)
 #   env: SEEDS (5), DEADLINE_S (540: every run is stopped this many seconds after the start, so its
 #        finished epochs come back within the device's 600 s per call), XLA_FLAGS (passed through),
 #        SETTINGS ("--set overlap_evaluation=true": evaluation stepped alongside training, the same
@@ -36,20 +38,18 @@ util_pid=$!
 [ "${MPS:-0}" = 1 ] && mps_start && echo "MPS on" | tee -a "$logs/card.txt"
 pids=()
 left=$(( deadline - ($(date +%s) - start) ))
-for t in ${tasks//,/ }; do
-  for a in $groups; do
-    (
-      s=$(date +%s)
-      # --stop-after: the sweep stops itself, checkpointed, after the last chunk that fits; timeout
-      # is the fallback if a chunk overruns.
-      timeout --signal=TERM "$left" python3 -m mqes_jax.cli sweep experiments/table3.toml --tasks "$t" \
-        --algos "$a" --share-programs --seeds "$seeds" --out "$work" --no-progress $settings \
-        --stop-after $(( left - 15 )) \
-        --checkpoint-every "$checkpoint_s" >> "$logs/$t-${a//,/_}.log" 2>&1
-      echo "$t $a rc=$? wall_s=$(( $(date +%s) - s ))" | tee -a "$logs/walls.txt"
-    ) &
-    pids+=($!)
-  done
+for a in $groups; do
+  (
+    s=$(date +%s)
+    # --stop-after: the sweep stops itself, checkpointed, after the last chunk that fits; timeout
+    # is the fallback if a chunk overruns.
+    timeout --signal=TERM "$left" python3 -m mqes_jax.cli sweep experiments/table3.toml --tasks "$tasks" \
+      --algos "$a" --share-programs --seeds "$seeds" --out "$work" --no-progress $settings \
+      --stop-after $(( left - 15 )) \
+      --checkpoint-every "$checkpoint_s" >> "$logs/${tasks//,/_}-${a//,/_}.log" 2>&1
+    echo "$tasks $a rc=$? wall_s=$(( $(date +%s) - s ))" | tee -a "$logs/walls.txt"
+  ) &
+  pids+=($!)
 done
 wait "${pids[@]}"  # the sweeps only: a bare `wait` would also wait for the nvidia-smi logger
 kill $util_pid

@@ -113,11 +113,12 @@ def load_params(run_dir, seed: int | None = None, point: dict | None = None) -> 
   """``ActingParams`` of one member of a finished (or checkpointed) run; default: its first seed.
 
   point: for a run with a grid, the grid point of the member (e.g. ``{"algo": "mqes_q"}`` or
-  ``{"exploration_ratio": 0.4}``); the returned params carry that member's algorithm and settings.
+  ``{"exploration_ratio": 0.4}``, or with a task and its sparse variant ``{"task": "ant", "algo": "sac"}``); the returned params carry that member's algorithm and settings.
   """
   from mqes_jax import checkpoint
   from mqes_jax.config import TrainConfig
-  from mqes_jax.runner import GRID_ALGO, behaviour_algos, grid_members, member_inputs, traced_field_names
+  from mqes_jax.runner import (GRID_ALGO, GRID_TASK, behaviour_algos, grid_members, member_inputs, member_tasks,
+                               traced_field_names)
   from mqes_jax.train import make_trainer
 
   run_dir = Path(run_dir)
@@ -136,13 +137,13 @@ def load_params(run_dir, seed: int | None = None, point: dict | None = None) -> 
   if len(chosen) != 1:
     raise ValueError(f"point {point} does not pick one member of run {run_dir}; its grid points: {points}")
   member = members[chosen[0]]
-  trainer = make_trainer(config, behaviour_algos=behaviour_algos(grid))
+  trainer = make_trainer(config, behaviour_algos=behaviour_algos(grid), member_tasks=member_tasks(grid))
   like = jax.eval_shape(jax.vmap(trainer.init), *member_inputs(config, members))
   params = checkpoint.restore_acting_params(run_dir, checkpoint.acting_params(like))
   pick = lambda tree: jax.tree.map(lambda x: jnp.asarray(x[chosen[0]]), tree)
   where = traced_field_names()
   config = dataclasses.replace(
-      config, algo=member.get(GRID_ALGO, config.algo),
+      config, algo=member.get(GRID_ALGO, config.algo), task=member.get(GRID_TASK, config.task),
       exploration=config.exploration.replace(**{k: v for k, v in member.items() if where.get(k) == "exploration"}))
   critic = pick(params["critic"])
   if get_algorithm(config.algo).critic == "scalar" and trainer.networks.num_outputs > 1:

@@ -56,32 +56,47 @@ def traced_field_names() -> dict[str, str]:
 # A grid may also vary "algo": its members share the program and differ in the behaviour policy and
 # the critic's losses (``SeedState.behaviour_index``; scalar critics as output 0 of quantile ones).
 GRID_ALGO = "algo"
+# ... and "task", between a task and its sparse variant: they step one environment (the sparse one
+# keeps the dense reward), and members differ in the reward they learn from (``SeedState.task_index``).
+GRID_TASK = "task"
+
+
+def _named(points: Sequence[dict] | None, field: str) -> tuple[str, ...] | None:
+  names = [p[field] for p in points or [] if field in p]
+  if not names:
+    return None
+  if len(names) != len(points):
+    raise ValueError(f"grid field {field!r} must be set in every grid point or in none")
+  return tuple(dict.fromkeys(names))
 
 
 def behaviour_algos(points: Sequence[dict] | None) -> tuple[str, ...] | None:
   """The algorithms that grid points (or members) name under "algo", in first-seen order (None:
   they name none)."""
-  names = [p[GRID_ALGO] for p in points or [] if GRID_ALGO in p]
-  if not names:
-    return None
-  if len(names) != len(points):
-    raise ValueError(f"grid field {GRID_ALGO!r} must be set in every grid point or in none")
-  return tuple(dict.fromkeys(names))
+  return _named(points, GRID_ALGO)
+
+
+def member_tasks(points: Sequence[dict] | None) -> tuple[str, ...] | None:
+  """The tasks that grid points (or members) name under "task", in first-seen order (None: none)."""
+  return _named(points, GRID_TASK)
 
 
 def grid_members(config: TrainConfig, grid: Sequence[dict] | None = None) -> list[dict]:
   """The vmapped members of a run: every grid point x every seed, as labels {"seed": id, **point}."""
-  from mqes_jax.train import check_behaviour_algos
+  from mqes_jax.train import check_behaviour_algos, check_member_tasks
 
   valid = traced_field_names()
   for point in grid or []:
     for name in point:
-      if name not in valid and name != GRID_ALGO:
+      if name not in valid and name not in (GRID_ALGO, GRID_TASK):
         raise ValueError(f"grid field {name!r} is not a traced hyperparameter; valid: "
-                         f"{', '.join([*valid, GRID_ALGO])}")
+                         f"{', '.join([*valid, GRID_ALGO, GRID_TASK])}")
   names = behaviour_algos(grid)
   if names:
     check_behaviour_algos(config.algo, names)
+  tasks = member_tasks(grid)
+  if tasks:
+    check_member_tasks(config.task, tasks)
   return [{"seed": config.seed + i, **point} for point in (grid or [{}]) for i in range(config.seeds)]
 
 
@@ -98,7 +113,9 @@ def member_inputs(config: TrainConfig, members: Sequence[dict]):
   exploration = stack([settings(m, "exploration", config.exploration) for m in members])
   names = behaviour_algos(members) or (config.algo,)  # the order make_trainer's behaviour_algos get
   index = jnp.asarray([names.index(m.get(GRID_ALGO, config.algo)) for m in members], jnp.int32)
-  return keys, learning, exploration, index
+  tasks = member_tasks(members) or (config.task,)  # and its member_tasks
+  task_index = jnp.asarray([tasks.index(m.get(GRID_TASK, config.task)) for m in members], jnp.int32)
+  return keys, learning, exploration, index, task_index
 
 
 def make_chunk_fn(trainer: Trainer, chunk_epochs: int):
@@ -257,7 +274,7 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
     return {"summary": json.loads((out / "summary.json").read_text()), "states": None,
             "rows": _read_rows(out / "metrics.csv", config.num_epochs), "trainer": None, "skipped": True}
 
-  trainer = make_trainer(config, behaviour_algos=behaviour_algos(grid))
+  trainer = make_trainer(config, behaviour_algos=behaviour_algos(grid), member_tasks=member_tasks(grid))
   n = len(members)
   item_bytes = replay_buffer.bytes_per_item(trainer.transition_spec)
   log(f"replay buffer: {n} members (seeds x grid) x {config.capacity:,} transitions x {item_bytes} B = "

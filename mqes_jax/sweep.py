@@ -28,7 +28,9 @@ File format (TOML)::
     share_programs = true       # optional: per task, all algorithms run as members of one program,
                                 # in OUT/<task>/sac+dsac+mqes_g+mqes_q: one compile instead of four,
                                 # and on a GPU one batched physics call per step for all of them
-                                # (see the README's measurements)
+                                # (see the README's measurements). A task and its sparse variant
+                                # with the same settings also share it (OUT/ant+sparse_ant/...):
+                                # they step the same model, so one physics call serves both.
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ from typing import Any
 from mqes_jax.algorithms import check_algo_name
 from mqes_jax.config import TrainConfig, config_from_flat
 from mqes_jax.envs import check_task_name
+from mqes_jax.envs.sparse import reward_variants
 
 HELP = "run a sweep of tasks x algorithms x seeds (x grid) from a TOML file; rerun to resume"
 
@@ -99,10 +102,11 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
       raise ValueError(f"{path}: grid.{k} must be a non-empty list, got {v!r}")
   grid = tuple(dict(zip(grid_spec, values)) for values in itertools.product(*grid_spec.values())) if grid_spec else ()
 
-  from mqes_jax.runner import GRID_ALGO, grid_members
+  from mqes_jax.runner import GRID_ALGO, GRID_TASK, grid_members
 
-  if GRID_ALGO in grid_spec:
-    raise ValueError(f"{path}: grid.{GRID_ALGO} is not allowed; list algorithms in 'algos' (and set share_programs)")
+  for field, where in ((GRID_ALGO, "algorithms in 'algos'"), (GRID_TASK, "tasks in 'tasks'")):
+    if field in grid_spec:
+      raise ValueError(f"{path}: grid.{field} is not allowed; list {where} (and set share_programs)")
   share = spec.get("share_programs", False)
   if not isinstance(share, bool):
     raise ValueError(f"{path}: share_programs must be true or false, got {share!r}")
@@ -116,22 +120,51 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
                        f"differ: {settings}; give them the same settings or set share_programs = false")
     return settings[0]
 
-  cells = []
-  for task, group in itertools.product(tasks, groups):
+  def task_config(task, group):
     flat = {**spec.get("config", {}), **spec.get("task", {}).get(task, {}), **algo_settings(group),
             **{k: v for k, v in overrides.items() if v is not None}}
     flat |= {"task": task, "algo": group[0], "seeds": spec.get("seeds", 5), "seed": spec.get("seed", 0)}
     if "steps" in overrides and overrides["steps"] is not None:
       flat["steps"] = overrides["steps"]
-    config = config_from_flat(flat).validate()
-    cell_grid = grid
+    return config_from_flat(flat).validate()
+
+  # share_programs: a task and its sparse variant with the same settings also share a program
+  task_groups, placed = [], set()
+  for task in tasks:
+    if task in placed:
+      continue
+    group = [task]
+    for other in tasks:
+      if share and other not in placed and other != task and _share_an_environment(task, other) and (
+          dataclasses.replace(task_config(other, algos), task=task) == task_config(task, algos)):
+        group.append(other)
+        break
+    placed |= set(group)
+    task_groups.append(group)
+
+  cells = []
+  for task_group, group in itertools.product(task_groups, groups):
+    config = task_config(task_group[0], group)
+    points = grid or ({},)
+    if len(task_group) > 1:
+      points = tuple({**p, GRID_TASK: t} for p in points for t in task_group)
     if len(group) > 1:
-      cell_grid = tuple({**p, GRID_ALGO: a} for p in (grid or ({},)) for a in group)
-    cells.append(Cell(task, "+".join(group), config, cell_grid))
+      points = tuple({**p, GRID_ALGO: a} for p in points for a in group)
+    cell_grid = grid if points == (grid or ({},)) else points
+    cells.append(Cell("+".join(task_group), "+".join(group), config, cell_grid))
   for cell in cells:  # checked here, before anything compiles
     if cell.grid:
       grid_members(cell.config, cell.grid)
   return Sweep(name=name, out=Path(spec.get("out", f"runs/{name}")), cells=tuple(cells))
+
+
+def _share_an_environment(a: str, b: str) -> bool:
+  """Whether tasks ``a`` and ``b`` are a task and its sparse variant (one environment steps both)."""
+  try:
+    reward_variants((a, b))
+    return True
+  except ValueError:
+    return False
 
 
 def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s: float | None = 300.0,

@@ -26,7 +26,8 @@ from mqes_jax import losses, replay_buffer
 from mqes_jax.algorithms import get_algorithm
 from mqes_jax.behaviour import make_behaviour_policy
 from mqes_jax.config import TrainConfig
-from mqes_jax.envs import EpisodeState, Task, Transition, make_task
+from mqes_jax.envs import EpisodeState, Task, Transition, check_task_name, make_task
+from mqes_jax.envs.sparse import reward_variants
 from mqes_jax.envs.time_limit import canonical
 from mqes_jax.networks import Networks, make_networks, pad_outputs, sample_tanh_gaussian, squashed_sample
 
@@ -53,6 +54,9 @@ class SeedState:
   grad_steps: jax.Array
   behaviour_index: jax.Array
   """Index into ``Trainer.behaviour_algos``: the algorithm whose behaviour policy this member uses."""
+  task_index: jax.Array
+  """Index into ``Trainer.member_tasks``: the task (of a task and its sparse variant) whose reward this
+  member is trained and evaluated on."""
 
 
 class EvaluationEpisodes(NamedTuple):
@@ -69,6 +73,7 @@ class PendingEvaluation(NamedTuple):
   actor_params: Any
   key: jax.Array
   due: jax.Array
+  task_index: jax.Array
 
 
 class Trainer(NamedTuple):
@@ -76,7 +81,7 @@ class Trainer(NamedTuple):
   task: Task
   networks: Networks
   init: Callable
-  """``init(key, learning=None, exploration=None, behaviour_index=0) -> SeedState``"""
+  """``init(key, learning=None, exploration=None, behaviour_index=0, task_index=0) -> SeedState``"""
   run_epoch: Callable
   """``run_epoch(state, epoch_index) -> (state, metrics)``; epoch_index is a shared int32."""
   run_epochs: Callable
@@ -86,13 +91,16 @@ class Trainer(NamedTuple):
   train: Callable
   """``train(key) -> (state, metrics stacked over epochs)``"""
   evaluate: Callable
-  """``evaluate(actor_params, key) -> mean deterministic return``"""
+  """``evaluate(actor_params, key, task_index=0) -> mean deterministic return``"""
   update: Callable
   """``update(state, batch, key) -> (state, metrics)``: one gradient step of critic, actor and
   temperature on a sampled batch, the function ``run_epoch`` steps with (exposed for benchmarks)."""
   transition_spec: Transition
   behaviour_algos: tuple[str, ...]
   """Algorithms whose behaviour policies and losses members may use (default: config.algo)."""
+  member_tasks: tuple[str, ...]
+  """Tasks whose rewards members may be trained on (default: config.task; or a task and its sparse
+  variant, stepped as one environment)."""
 
 
 UPDATE_METRICS = ("critic_loss", "actor_loss", "alpha", "entropy", "q_mean")
@@ -145,20 +153,47 @@ def check_behaviour_algos(algo: str, behaviour_algos) -> tuple[str, ...]:
   return names
 
 
-def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=None) -> Trainer:
+def check_member_tasks(task: str, member_tasks) -> tuple[tuple[str, ...], str, tuple[bool, ...]]:
+  """The tasks whose members one program runs (default: ``task`` alone), the task whose environment
+  steps them, and per task whether its reward is that environment's dense reward; checked."""
+  names = tuple(member_tasks or (task,))
+  for name in names:
+    check_task_name(name)
+  if task not in names:
+    raise ValueError(f"the run's task {task!r} must be one of its members' tasks {list(names)}")
+  env_task, dense = reward_variants(names)
+  return names, env_task, dense
+
+
+def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=None, member_tasks=None) -> Trainer:
   """The training functions of ``config``. ``behaviour_algos`` (default ``(config.algo,)``): the
   algorithms members of one program may explore with, chosen per member by ``behaviour_index``;
   each trains its own critic's losses (e.g. sac, dsac, mqes_g and mqes_q in one program: sac's
-  members train a scalar critic held as output 0 of the program's quantile critic)."""
+  members train a scalar critic held as output 0 of the program's quantile critic).
+  ``member_tasks`` (default ``(config.task,)``): a task and its sparse variant, chosen per member by
+  ``task_index``; both step one environment (the sparse one, which keeps the dense reward), so one
+  batched physics call serves the members of both."""
   config.validate()
   behaviour_algos = check_behaviour_algos(config.algo, behaviour_algos)
+  member_tasks, env_task, dense_rewards = check_member_tasks(config.task, member_tasks)
+  if task is not None and len(member_tasks) > 1:
+    raise ValueError("a given Task serves one task; leave task=None for member_tasks")
   # The program's critic is quantile if any member's is. A scalar-critic member (sac, oac) of such a
   # program ("mixed") holds its critic as output 0: a scalar critic's parameters, zero-padded.
   kinds = [get_algorithm(a).critic for a in behaviour_algos]
   critic = "quantile" if "quantile" in kinds else "scalar"
   mixed = len(set(kinds)) > 1
-  task = task or make_task(config.task, config.episode_length, config.physics_iterations,
+  task = task or make_task(env_task, config.episode_length, config.physics_iterations,
                            config.physics_ls_iterations)
+  if any(dense_rewards):  # indexed by task_index: which members take the dense reward
+    dense_members = jnp.asarray(dense_rewards)
+
+    def step_env(env_state, action, task_index):
+      stepped = task.env.step(env_state, action)
+      reward = jnp.where(dense_members[task_index], stepped.metrics["dense_reward"], stepped.reward)
+      return stepped.replace(reward=reward)
+  else:
+    step_env = lambda env_state, action, task_index: task.env.step(env_state, action)
   num_outputs = config.num_quantiles if critic == "quantile" else 1
   nets = make_networks(task.obs_size, task.action_size, config.hidden_sizes, num_outputs)
   # indexed by behaviour_index: which members train scalar critics
@@ -176,7 +211,7 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
       terminated=jax.ShapeDtypeStruct((), jnp.float32),
   )
 
-  def init(key, learning=None, exploration=None, behaviour_index=0) -> SeedState:
+  def init(key, learning=None, exploration=None, behaviour_index=0, task_index=0) -> SeedState:
     learning = _as_arrays(config.learning if learning is None else learning)
     exploration = config.exploration if exploration is None else exploration
     exploration = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), exploration)
@@ -204,6 +239,7 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
         env_steps=jnp.zeros((), jnp.int32),
         grad_steps=jnp.zeros((), jnp.int32),
         behaviour_index=jnp.asarray(behaviour_index, jnp.int32),
+        task_index=jnp.asarray(task_index, jnp.int32),
     )
 
   # -- gradient step -------------------------------------------------------------------------------
@@ -294,13 +330,14 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
       return squashed_sample(*nets.actor_apply(state.actor_params, obs), k_act), _nan_like(diagnostics)
 
     action, diagnostics = jax.lax.cond(learn, explore, warm_up, None)
-    if evaluation is None:
-      env, transition, info = task.step_to(state.env, action, fresh)
+    if evaluation is None:  # = task.step_to(state.env, action, fresh), with the member's reward
+      env, transition, info = task.advance(state.env, action, step_env(state.env.env_state, action, state.task_index),
+                                           fresh)
     else:
       eval_params, episodes, active = evaluation
       both = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), state.env.env_state, episodes.env_state)
       actions = jnp.concatenate([action[None], eval_action(eval_params, episodes)])
-      stepped = jax.vmap(task.env.step)(both, actions)
+      stepped = jax.vmap(step_env, in_axes=(0, 0, None))(both, actions, state.task_index)
       env, transition, info = task.advance(state.env, action, jax.tree.map(lambda x: x[0], stepped), fresh)
       episodes = eval_record(episodes, jax.tree.map(lambda x: x[1:], stepped), active)
     state = state.replace(env=env, key=key, env_steps=state.env_steps + 1,
@@ -353,14 +390,15 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
     metrics["env_steps"] = state.env_steps
     key, k_eval = jax.random.split(state.key)
     state = state.replace(key=key)
-    own = PendingEvaluation(state.actor_params, k_eval, (epoch_index + 1) % config.eval_every == 0)
+    own = PendingEvaluation(state.actor_params, k_eval, (epoch_index + 1) % config.eval_every == 0, state.task_index)
     pending_result = None
     if pending is not None:
       pending_result = jnp.where(pending.due, eval_result(episodes_in_flight), jnp.nan)
     return state, metrics, own, pending_result
 
   def run_pending(pending: PendingEvaluation):
-    return jax.lax.cond(pending.due, lambda: evaluate(pending.actor_params, pending.key), lambda: jnp.full((), jnp.nan))
+    return jax.lax.cond(pending.due, lambda: evaluate(pending.actor_params, pending.key, pending.task_index),
+                        lambda: jnp.full((), jnp.nan))
 
   def run_epoch(state: SeedState, epoch_index):
     state, metrics, own, _ = epoch(state, epoch_index, None)
@@ -383,7 +421,7 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
       state, metrics, own, pending_result = epoch(state, epoch_index, pending)
       return (state, own), (metrics, pending_result)
 
-    nothing_due = each(lambda s: PendingEvaluation(s.actor_params, s.key, jnp.zeros((), bool)))(states)
+    nothing_due = each(lambda s: PendingEvaluation(s.actor_params, s.key, jnp.zeros((), bool), s.task_index))(states)
     (states, last), (metrics, pending_results) = jax.lax.scan(lift(body), (states, nothing_due), epoch_indices)
     # pending_results[e] is epoch e-1's evaluation; the last epoch's runs here.
     last_result = each(run_pending)(last)
@@ -404,16 +442,18 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
     alive = jnp.where(counted, 1.0 - next_env_state.done, episodes.alive)
     return EvaluationEpisodes(next_env_state, alive, total)
 
-  def eval_step(actor_params, episodes: EvaluationEpisodes) -> EvaluationEpisodes:
-    next_env_state = jax.vmap(task.env.step)(episodes.env_state, eval_action(actor_params, episodes))
+  def eval_step(actor_params, episodes: EvaluationEpisodes, task_index) -> EvaluationEpisodes:
+    next_env_state = jax.vmap(step_env, in_axes=(0, 0, None))(episodes.env_state, eval_action(actor_params, episodes),
+                                                              task_index)
     return eval_record(episodes, next_env_state)
 
   def eval_result(episodes: EvaluationEpisodes):
     return jnp.mean(episodes.total)
 
-  def evaluate(actor_params, key):
+  def evaluate(actor_params, key, task_index=0):
     """Mean undiscounted return of eval_episodes deterministic episodes (tanh of the mean action)."""
-    episodes, _ = jax.lax.scan(lambda e, _: (eval_step(actor_params, e), None), eval_begin(key), None,
+    task_index = jnp.asarray(task_index, jnp.int32)
+    episodes, _ = jax.lax.scan(lambda e, _: (eval_step(actor_params, e, task_index), None), eval_begin(key), None,
                                config.episode_length)
     return eval_result(episodes)
 
@@ -421,7 +461,8 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
     return run_epochs(init(key), jnp.arange(config.num_epochs, dtype=jnp.int32))
 
   return Trainer(config=config, task=task, networks=nets, init=init, run_epoch=run_epoch, run_epochs=run_epochs, train=train, update=update,
-                 evaluate=evaluate, transition_spec=transition_spec, behaviour_algos=behaviour_algos)
+                 evaluate=evaluate, transition_spec=transition_spec, behaviour_algos=behaviour_algos,
+                 member_tasks=member_tasks)
 
 
 def make_train(config: TrainConfig) -> Callable:

@@ -186,3 +186,53 @@ def test_grid_algo_must_be_set_everywhere_or_nowhere():
     grid_members(dataclasses.replace(BASE, algo="dsac"), [{"algo": "dsac"}, {"exploration_ratio": 0.4}])
   with pytest.raises(ValueError, match="unknown algorithm 'sacc'"):
     grid_members(dataclasses.replace(BASE, algo="dsac"), [{"algo": "sacc"}, {"algo": "dsac"}])
+
+
+def test_a_task_and_its_sparse_variant_as_members_of_one_program_match_their_own_runs(runs, tmp_path):
+  # sparse_point_mass steps point_mass's environment and keeps its reward as metrics["dense_reward"]:
+  # one program (one batched environment call per step) runs members of both tasks, each learning
+  # from its own task's reward, and each must follow its own run.
+  from mqes_jax import report
+
+  sparse_alone = train_run(dataclasses.replace(BASE, task="sparse_point_mass", algo="mqes_g"), tmp_path / "sparse",
+                           progress=False)
+  runs = {"point_mass": runs["mqes_g"][1], "sparse_point_mass": sparse_alone}
+  grid = [{"task": "sparse_point_mass"}, {"task": "point_mass"}]
+  cfg = dataclasses.replace(BASE, algo="mqes_g")
+  merged = train_run(cfg, tmp_path / "paired", progress=False, grid=grid)
+  assert merged["trainer"].member_tasks == ("sparse_point_mass", "point_mass")
+  np.testing.assert_array_equal(merged["states"].task_index, [0, 0, 1, 1])
+  for task, alone in runs.items():
+    for seed in (0, 1):
+      a = [r for r in merged["rows"] if r["task"] == task and r["seed"] == seed]
+      b = [r for r in alone["rows"] if r["seed"] == seed]
+      assert len(a) == len(b) == BASE.num_epochs
+      for k in ("eval_return", "train_return", "critic_loss", "actor_loss", "shift_sigma_norm"):
+        np.testing.assert_allclose([r[k] for r in a], [r[k] for r in b], rtol=1e-4, atol=1e-4, err_msg=(task, k))
+  sparse_evals = np.array([r["eval_return"] for r in sparse_alone["rows"]])
+  assert np.all((sparse_evals >= 0) & (sparse_evals <= BASE.episode_length))  # an indicator's return
+  assert sorted((c.task, c.algo, c.label) for c in report.load_cells(tmp_path / "paired")) == [
+      ("point_mass", "mqes_g", "mqes_g"), ("sparse_point_mass", "mqes_g", "mqes_g")]
+  p = mqes_jax.load_params(tmp_path / "paired", seed=1, point={"task": "sparse_point_mass"})
+  jax.tree.map(lambda a, b: np.testing.assert_array_equal(a, b[1]), p.actor, merged["states"].actor_params)
+  # evaluation stepped with training (one environment call for both) gives the same numbers
+  overlapped = train_run(dataclasses.replace(cfg, overlap_evaluation=True), tmp_path / "overlap", progress=False,
+                         grid=grid)
+  for a, b in zip(overlapped["rows"], merged["rows"]):
+    for k in ("eval_return", "train_return", "critic_loss"):
+      np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-4, err_msg=k)
+
+
+def test_only_a_task_and_its_sparse_variant_share_an_environment():
+  from mqes_jax.envs.sparse import reward_variants
+  from mqes_jax.runner import grid_members
+
+  assert reward_variants(["ant", "sparse_ant"]) == ("sparse_ant", (True, False))
+  assert reward_variants(["sparse_hopper"]) == ("sparse_hopper", (False,))
+  for tasks in (["ant", "hopper"], ["ant", "sparse_hopper"], ["pusher", "sparse_pusher"]):
+    with pytest.raises(ValueError, match="only a task and its sparse variant"):
+      reward_variants(tasks)
+  with pytest.raises(ValueError, match="must be one of its members' tasks"):
+    grid_members(BASE, [{"task": "ant"}, {"task": "sparse_ant"}])
+  with pytest.raises(ValueError, match="every grid point or in none"):
+    grid_members(BASE, [{"task": "point_mass"}, {"exploration_ratio": 0.4}])

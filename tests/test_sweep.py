@@ -99,6 +99,17 @@ def test_share_programs_runs_all_algorithms_of_a_task_in_one_program(tmp_path):
                '[algo.mqes_g]\nnum_samples = 4\n')
   with pytest.raises(ValueError, match="share a program.*settings differ"):
     load_sweep(f)
+  # a task and its sparse variant with the same settings: one program, members labelled by task
+  f.write_text('tasks = ["sparse_point_mass", "hopper", "point_mass", "sparse_hopper"]\nalgos = ["sac", "dsac"]\n'
+               'share_programs = true\n[task.hopper]\nsteps = 2000\n')
+  cells = load_sweep(f).cells
+  assert [c.name for c in cells] == ["sparse_point_mass+point_mass/sac+dsac", "hopper/sac+dsac", "sparse_hopper/sac+dsac"]
+  assert cells[0].config.task == "sparse_point_mass"
+  assert list(cells[0].grid) == [{"task": t, "algo": a} for t in ("sparse_point_mass", "point_mass") for a in ("sac", "dsac")]
+  assert [c.name for c in load_sweep(f, {"share_programs": False}).cells][:2] == ["sparse_point_mass/sac", "sparse_point_mass/dsac"]
+  f.write_text('tasks = ["point_mass"]\nalgos = ["sac"]\n[grid]\ntask = ["point_mass"]\n')
+  with pytest.raises(ValueError, match="grid.task is not allowed"):
+    load_sweep(f)
 
 
 SWEEP = """

@@ -79,7 +79,11 @@ QUANTITIES: dict[str, tuple[Callable, str]] = {
     "walker2d": (_metric("x_velocity"), "torso forward (x) velocity, metrics['x_velocity']"),
     "humanoid": (_metric("x_velocity"), "centre-of-mass forward (x) velocity, metrics['x_velocity']"),
     "humanoidstandup": (_torso_rise, "torso upward velocity, (z_after - z_before) / dt"),
+    # not a paper task: the pure-JAX test task, rewarded within POINT_MASS_RADIUS of its goal
+    "point_mass": (lambda env, prev, nxt: -nxt.metrics["distance"], "minus the distance to the goal"),
 }
+POINT_MASS_RADIUS = 0.2
+"""sparse_point_mass's fixed threshold (-distance >= -radius); a test task, not calibrated."""
 
 
 def base_name(task: str) -> str:
@@ -106,6 +110,8 @@ def load_thresholds(path: str = THRESHOLDS_FILE) -> dict:
 
 
 def threshold(base: str) -> float:
+  if base == "point_mass":
+    return -POINT_MASS_RADIUS
   entry = load_thresholds().get(base)
   if entry is None:
     raise ValueError(f"no calibrated threshold for sparse_{base} in {THRESHOLDS_FILE}; "
@@ -166,6 +172,23 @@ def make_sparse(base: str, threshold_value: float | None = None):
 
   thr = threshold(base) if threshold_value is None else threshold_value
   return SparseReward(brax_env(base), base, thr)
+
+
+def reward_variants(tasks) -> tuple[str, tuple[bool, ...]]:
+  """For tasks that differ only in their reward (a task and its sparse variant: the same model,
+  observations and termination), the task whose environment steps them all and, per task, whether
+  its reward is that environment's ``metrics['dense_reward']`` (the base task's own reward, which the
+  sparse wrapper keeps) rather than its reward. One batched physics call then serves both.
+  Raises a ValueError naming the valid combinations otherwise."""
+  tasks = tuple(tasks)
+  bases = {t[len("sparse_"):] if t.startswith("sparse_") else t for t in tasks}
+  base = next(iter(bases))
+  if len(tasks) == 1:
+    return tasks[0], (False,)
+  if len(bases) != 1 or base not in QUANTITIES or len(set(tasks)) != len(tasks):
+    raise ValueError(f"tasks {list(tasks)} cannot share one environment: only a task and its sparse variant can "
+                     f"(e.g. ant and sparse_ant); bases with a sparse variant: {', '.join(sorted(QUANTITIES))}")
+  return f"sparse_{base}", tuple(t == base for t in tasks)
 
 
 _SHORT = {

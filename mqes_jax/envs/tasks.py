@@ -155,6 +155,16 @@ register_task("point_mass", _point_mass, "Pure-JAX 2-D reaching (no physics engi
               mjx=False)
 
 
+def _sparse_point_mass():
+  from mqes_jax.envs import sparse
+
+  return sparse.SparseReward(_point_mass(), "point_mass", sparse.threshold("point_mass"))
+
+
+register_task("sparse_point_mass", _sparse_point_mass,
+              "point_mass with reward 1 on a step within 0.2 of the goal, else 0 (for tests).", mjx=False)
+
+
 # -- Task variants (issue 4): sparse rewards (Sec. 5.3) and Stochastic Ant (Sec. 5.4.1). ----------
 # Their modules import Brax only when a task is built, so registering them here stays cheap.
 from mqes_jax.envs import sparse as _sparse, stochastic_ant as _stochastic_ant  # noqa: E402
