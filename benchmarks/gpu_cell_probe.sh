@@ -4,7 +4,7 @@
 # MJX step at the batch sizes a one-task (220 = 20 members x 11 environments) or two-task (440)
 # program calls, with each task's own solver settings and with the line-search cap.
 #
-#   bash benchmarks/gpu_cell_probe.sh      (carry .whl; env: SWEEP_S, 180: seconds for the ant sweep)
+#   bash benchmarks/gpu_cell_probe.sh      (carry .whl; env: SWEEP_S, 170: seconds for the ant sweep)
 #
 # Writes $OUT/probe.txt (every timing line) and $OUT/probe.tgz (the sweep's files, the bench JSON).
 set -u
@@ -13,14 +13,14 @@ export XLA_PYTHON_CLIENT_PREALLOCATE=false
 out=${OUT:-/tmp}; log=$out/probe.txt; work=/tmp/probe; mkdir -p "$work"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$log"
 s=$(date +%s)
-timeout "${SWEEP_S:-180}" python3 -m mqes_jax.cli sweep experiments/table3.toml --tasks ant,sparse_ant --share-programs \
+timeout "${SWEEP_S:-170}" python3 -m mqes_jax.cli sweep experiments/table3.toml --tasks ant,sparse_ant --share-programs \
   --steps 20000 --set warmup_steps=2500 --set overlap_evaluation=true --set epochs_per_chunk=10 \
   --out "$work/sweep" --no-progress --checkpoint-every 100000 > "$work/sweep.log" 2>&1
 echo "ant sweep rc=$? wall_s=$(( $(date +%s) - s ))" | tee -a "$log"
 grep -E "compil|epochs [0-9]+-[0-9]+|rror" "$work/sweep.log" | tail -n 25 | tee -a "$log"
 bench() {  # TASK BATCHES TAG [FLAGS...]
   local task=$1 batches=$2 tag=$3; shift 3
-  timeout 55 python3 -m benchmarks.bench --gpu --task "$task" --only env --env-batches "$batches" \
+  timeout 45 python3 -m benchmarks.bench --gpu --task "$task" --only env --env-batches "$batches" \
     --min-time 2 --tag "$tag" --out "$work/bench" "$@" 2>&1 | grep -E "env step batch [0-9]|rror" \
     | sed "s/^/$task $tag: /" | tee -a "$log"
 }
@@ -29,7 +29,6 @@ bench hopper 220,440 own
 bench hopper 220,440 ls4 --physics-ls-iterations 4
 bench humanoidstandup 220 own
 bench walker2d 220,440 own
-bench halfcheetah 220 own
 echo "total wall_s=$(( $(date +%s) - s ))" | tee -a "$log"
 (cd "$work" && find . -type f \( -name '*.json' -o -name '*.csv' -o -name '*.md' -o -name '*.log' \) -size -4M -print0 \
   | tar czf "$out/probe.tgz" --null -T -)
