@@ -4,7 +4,8 @@
 # MJX step at the batch sizes a one-task (220 = 20 members x 11 environments) or two-task (440)
 # program calls, with each task's own solver settings and with the line-search cap.
 #
-#   bash benchmarks/gpu_cell_probe.sh      (carry .whl; env: SWEEP_S, 170: seconds for the ant sweep)
+#   bash benchmarks/gpu_cell_probe.sh      (carry .whl; env: SWEEP_S, 170: seconds for the ant sweep;
+#        BUDGET_S, 540: a benchmark that could end past this many seconds from the start is skipped)
 #
 # Writes $OUT/probe.txt (every timing line) and $OUT/probe.tgz (the sweep's files, the bench JSON).
 set -u
@@ -20,6 +21,7 @@ echo "ant sweep rc=$? wall_s=$(( $(date +%s) - s ))" | tee -a "$log"
 grep -E "compil|epochs [0-9]+-[0-9]+|rror" "$work/sweep.log" | tail -n 25 | tee -a "$log"
 bench() {  # TASK BATCHES TAG [FLAGS...]
   local task=$1 batches=$2 tag=$3; shift 3
+  if (( $(date +%s) - s + 45 > ${BUDGET_S:-540} )); then echo "$task $tag: skipped (time)" | tee -a "$log"; return; fi
   timeout 45 python3 -m benchmarks.bench --gpu --task "$task" --only env --env-batches "$batches" \
     --min-time 2 --tag "$tag" --out "$work/bench" "$@" 2>&1 | grep -E "env step batch [0-9]|rror" \
     | sed "s/^/$task $tag: /" | tee -a "$log"
