@@ -350,8 +350,8 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
     if r["eval_return"] == r["eval_return"]:  # not NaN
       final[json.dumps({k: r[k] for k in members[0]})] = r["eval_return"]
   summary = {
-      "task": config.task,
-      "algo": config.algo,
+      "task": "+".join(trainer.member_tasks),  # e.g. "ant+sparse_ant" for a paired program
+      "algo": "+".join(trainer.behaviour_algos),
       "seeds": [m["seed"] for m in members],
       **({"grid": [{k: v for k, v in m.items() if k != "seed"} for m in members]} if grid else {}),
       "final_eval_return": [final.get(json.dumps(m)) for m in members],

@@ -202,6 +202,7 @@ def test_a_task_and_its_sparse_variant_as_members_of_one_program_match_their_own
   merged = train_run(cfg, tmp_path / "paired", progress=False, grid=grid)
   assert merged["trainer"].member_tasks == ("sparse_point_mass", "point_mass")
   np.testing.assert_array_equal(merged["states"].task_index, [0, 0, 1, 1])
+  assert (merged["summary"]["task"], merged["summary"]["algo"]) == ("sparse_point_mass+point_mass", "mqes_g")
   for task, alone in runs.items():
     for seed in (0, 1):
       a = [r for r in merged["rows"] if r["task"] == task and r["seed"] == seed]
