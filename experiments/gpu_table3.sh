@@ -52,7 +52,7 @@ for a in $groups; do
   pids+=($!)
 done
 wait "${pids[@]}"  # the sweeps only: a bare `wait` would also wait for the nvidia-smi logger
-kill $util_pid
+kill $util_pid 2>/dev/null  # (already gone if nvidia-smi could not run)
 [ "${MPS:-0}" = 1 ] && mps_stop
 echo "total wall_s=$(( $(date +%s) - start ))" | tee -a "$logs/walls.txt"
 cd "$work" && find . \( -name metrics.csv -o -name config.json -o -name summary.json -o -path './logs/*' \
