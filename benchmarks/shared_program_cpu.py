@@ -1,7 +1,8 @@
 """Algorithms as members of one program (chosen by a traced index) against runs of their own, on
 ant, 1 seed each, 1000 steps (300 warm-up), evaluation every epoch. Prints compile and run times.
 Run from the repository root: ``JAX_COMPILATION_CACHE_DIR= python benchmarks/shared_program_cpu.py [NAME ...]``
-(NAMES: merged3 = dsac+mqes_g+mqes_q, merged4 = sac+dsac+mqes_g+mqes_q, mqes_g, sac; default all).
+(NAMES: merged3 = dsac+mqes_g+mqes_q, merged4 = sac+dsac+mqes_g+mqes_q, mqes_g, sac; sparse4 =
+merged4 on sparse_ant; paired4 = merged4 on ant and sparse_ant as one program, 8 members; default all).
 """
 import dataclasses
 import sys
@@ -15,10 +16,15 @@ RUNS = {
     "mqes_g": ("mqes_g", None),
     "sac": ("sac", None),
 }
+ALGOS = [{"algo": a} for a in ("sac", "dsac", "mqes_g", "mqes_q")]
+TASK_RUNS = {  # name: (task, grid)
+    "sparse4": ("sparse_ant", ALGOS),
+    "paired4": ("ant", [{"task": t, **a} for t in ("ant", "sparse_ant") for a in ALGOS]),
+}
 cfg = TrainConfig(task="ant", algo="dsac", steps=1000, warmup_steps=300, seeds=1, epochs_per_chunk=1)
-for name in sys.argv[1:] or RUNS:
-  algo, grid = RUNS[name]
-  r = train_run(dataclasses.replace(cfg, algo=algo), f"/tmp/mb/{name}", progress=False, resume=False, grid=grid,
+for name in sys.argv[1:] or [*RUNS, *TASK_RUNS]:
+  task, (algo, grid) = (cfg.task, RUNS[name]) if name in RUNS else (TASK_RUNS[name][0], ("sac", TASK_RUNS[name][1]))
+  r = train_run(dataclasses.replace(cfg, task=task, algo=algo), f"/tmp/mb/{name}", progress=False, resume=False, grid=grid,
                 checkpoint_every_s=None, log=lambda m: None)
   s = r["summary"]
   print(name, "members", len(s["final_eval_return"]), "compile_s", s["compile_s"], "run_s", s["run_s"],
