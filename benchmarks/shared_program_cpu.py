@@ -10,22 +10,20 @@ import sys
 from mqes_jax.config import TrainConfig
 from mqes_jax.runner import train_run
 
-RUNS = {
-    "merged3": ("dsac", [{"algo": "dsac"}, {"algo": "mqes_g"}, {"algo": "mqes_q"}]),
-    "merged4": ("sac", [{"algo": "sac"}, {"algo": "dsac"}, {"algo": "mqes_g"}, {"algo": "mqes_q"}]),
-    "mqes_g": ("mqes_g", None),
-    "sac": ("sac", None),
-}
 ALGOS = [{"algo": a} for a in ("sac", "dsac", "mqes_g", "mqes_q")]
-TASK_RUNS = {  # name: (task, grid)
-    "sparse4": ("sparse_ant", ALGOS),
-    "paired4": ("ant", [{"task": t, **a} for t in ("ant", "sparse_ant") for a in ALGOS]),
+RUNS = {  # name: (task, algo, grid)
+    "merged3": ("ant", "dsac", [{"algo": "dsac"}, {"algo": "mqes_g"}, {"algo": "mqes_q"}]),
+    "merged4": ("ant", "sac", ALGOS),
+    "mqes_g": ("ant", "mqes_g", None),
+    "sac": ("ant", "sac", None),
+    "sparse4": ("sparse_ant", "sac", ALGOS),
+    "paired4": ("ant", "sac", [{"task": t, **a} for t in ("ant", "sparse_ant") for a in ALGOS]),
 }
 cfg = TrainConfig(task="ant", algo="dsac", steps=1000, warmup_steps=300, seeds=1, epochs_per_chunk=1)
-for name in sys.argv[1:] or [*RUNS, *TASK_RUNS]:
-  task, (algo, grid) = (cfg.task, RUNS[name]) if name in RUNS else (TASK_RUNS[name][0], ("sac", TASK_RUNS[name][1]))
-  r = train_run(dataclasses.replace(cfg, task=task, algo=algo), f"/tmp/mb/{name}", progress=False, resume=False, grid=grid,
-                checkpoint_every_s=None, log=lambda m: None)
+for name in sys.argv[1:] or RUNS:
+  task, algo, grid = RUNS[name]
+  r = train_run(dataclasses.replace(cfg, task=task, algo=algo), f"/tmp/mb/{name}", progress=False, resume=False,
+                grid=grid, checkpoint_every_s=None, log=lambda m: None)
   s = r["summary"]
   print(name, "members", len(s["final_eval_return"]), "compile_s", s["compile_s"], "run_s", s["run_s"],
         "env_steps/s", s["env_steps_per_s"], flush=True)

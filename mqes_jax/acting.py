@@ -113,7 +113,8 @@ def load_params(run_dir, seed: int | None = None, point: dict | None = None) -> 
   """``ActingParams`` of one member of a finished (or checkpointed) run; default: its first seed.
 
   point: for a run with a grid, the grid point of the member (e.g. ``{"algo": "mqes_q"}`` or
-  ``{"exploration_ratio": 0.4}``, or with a task and its sparse variant ``{"task": "ant", "algo": "sac"}``); the returned params carry that member's algorithm and settings.
+  ``{"exploration_ratio": 0.4}``; in a program of a task and its sparse variant, e.g. ``{"task":
+  "sparse_ant", "algo": "sac"}``); the returned params carry that member's algorithm and settings.
   """
   from mqes_jax import checkpoint
   from mqes_jax.config import TrainConfig

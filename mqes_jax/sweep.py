@@ -47,7 +47,6 @@ from typing import Any
 from mqes_jax.algorithms import check_algo_name
 from mqes_jax.config import TrainConfig, config_from_flat
 from mqes_jax.envs import check_task_name
-from mqes_jax.envs.sparse import reward_variants
 
 HELP = "run a sweep of tasks x algorithms x seeds (x grid) from a TOML file; rerun to resume"
 
@@ -128,43 +127,29 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
       flat["steps"] = overrides["steps"]
     return config_from_flat(flat).validate()
 
-  # share_programs: a task and its sparse variant with the same settings also share a program
-  task_groups, placed = [], set()
+  def program_key(task):
+    # share_programs: a task and its sparse variant (same base) with the same settings share a program
+    if not share:
+      return task
+    base = task.removeprefix("sparse_")
+    return base, dataclasses.replace(task_config(task, algos), task=base)
+
+  task_groups: dict[Any, list[str]] = {}
   for task in tasks:
-    if task in placed:
-      continue
-    group = [task]
-    for other in tasks:
-      if share and other not in placed and other != task and _share_an_environment(task, other) and (
-          dataclasses.replace(task_config(other, algos), task=task) == task_config(task, algos)):
-        group.append(other)
-        break
-    placed |= set(group)
-    task_groups.append(group)
+    task_groups.setdefault(program_key(task), []).append(task)
 
   cells = []
-  for task_group, group in itertools.product(task_groups, groups):
+  for task_group, group in itertools.product(task_groups.values(), groups):
     config = task_config(task_group[0], group)
-    points = grid or ({},)
-    if len(task_group) > 1:
-      points = tuple({**p, GRID_TASK: t} for p in points for t in task_group)
-    if len(group) > 1:
-      points = tuple({**p, GRID_ALGO: a} for p in points for a in group)
-    cell_grid = grid if points == (grid or ({},)) else points
+    cell_grid = grid
+    if len(task_group) > 1 or len(group) > 1:  # members labelled by what varies among them
+      label = lambda t, a: ({GRID_TASK: t} if len(task_group) > 1 else {}) | ({GRID_ALGO: a} if len(group) > 1 else {})
+      cell_grid = tuple({**p, **label(t, a)} for p in (grid or ({},)) for t in task_group for a in group)
     cells.append(Cell("+".join(task_group), "+".join(group), config, cell_grid))
   for cell in cells:  # checked here, before anything compiles
     if cell.grid:
       grid_members(cell.config, cell.grid)
   return Sweep(name=name, out=Path(spec.get("out", f"runs/{name}")), cells=tuple(cells))
-
-
-def _share_an_environment(a: str, b: str) -> bool:
-  """Whether tasks ``a`` and ``b`` are a task and its sparse variant (one environment steps both)."""
-  try:
-    reward_variants((a, b))
-    return True
-  except ValueError:
-    return False
 
 
 def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s: float | None = 300.0,

@@ -73,7 +73,6 @@ class PendingEvaluation(NamedTuple):
   actor_params: Any
   key: jax.Array
   due: jax.Array
-  task_index: jax.Array
 
 
 class Trainer(NamedTuple):
@@ -390,19 +389,19 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
     metrics["env_steps"] = state.env_steps
     key, k_eval = jax.random.split(state.key)
     state = state.replace(key=key)
-    own = PendingEvaluation(state.actor_params, k_eval, (epoch_index + 1) % config.eval_every == 0, state.task_index)
+    own = PendingEvaluation(state.actor_params, k_eval, (epoch_index + 1) % config.eval_every == 0)
     pending_result = None
     if pending is not None:
       pending_result = jnp.where(pending.due, eval_result(episodes_in_flight), jnp.nan)
     return state, metrics, own, pending_result
 
-  def run_pending(pending: PendingEvaluation):
-    return jax.lax.cond(pending.due, lambda: evaluate(pending.actor_params, pending.key, pending.task_index),
+  def run_pending(pending: PendingEvaluation, task_index):
+    return jax.lax.cond(pending.due, lambda: evaluate(pending.actor_params, pending.key, task_index),
                         lambda: jnp.full((), jnp.nan))
 
   def run_epoch(state: SeedState, epoch_index):
     state, metrics, own, _ = epoch(state, epoch_index, None)
-    return state, _with_eval_return(metrics, run_pending(own))
+    return state, _with_eval_return(metrics, run_pending(own, state.task_index))
 
   def run_epochs(states: SeedState, epoch_indices, batched: bool = False):
     """``run_epoch`` over ``epoch_indices`` (shared int32[E]), as one scan. With
@@ -421,10 +420,10 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
       state, metrics, own, pending_result = epoch(state, epoch_index, pending)
       return (state, own), (metrics, pending_result)
 
-    nothing_due = each(lambda s: PendingEvaluation(s.actor_params, s.key, jnp.zeros((), bool), s.task_index))(states)
+    nothing_due = each(lambda s: PendingEvaluation(s.actor_params, s.key, jnp.zeros((), bool)))(states)
     (states, last), (metrics, pending_results) = jax.lax.scan(lift(body), (states, nothing_due), epoch_indices)
     # pending_results[e] is epoch e-1's evaluation; the last epoch's runs here.
-    last_result = each(run_pending)(last)
+    last_result = each(run_pending)(last, states.task_index)
     return states, _with_eval_return(metrics, jnp.concatenate([pending_results[1:], last_result[None]]))
 
   def eval_begin(key) -> EvaluationEpisodes:

@@ -110,8 +110,6 @@ def load_thresholds(path: str = THRESHOLDS_FILE) -> dict:
 
 
 def threshold(base: str) -> float:
-  if base == "point_mass":
-    return -POINT_MASS_RADIUS
   entry = load_thresholds().get(base)
   if entry is None:
     raise ValueError(f"no calibrated threshold for sparse_{base} in {THRESHOLDS_FILE}; "
@@ -181,7 +179,7 @@ def reward_variants(tasks) -> tuple[str, tuple[bool, ...]]:
   sparse wrapper keeps) rather than its reward. One batched physics call then serves both.
   Raises a ValueError naming the valid combinations otherwise."""
   tasks = tuple(tasks)
-  bases = {t[len("sparse_"):] if t.startswith("sparse_") else t for t in tasks}
+  bases = {t.removeprefix("sparse_") for t in tasks}
   base = next(iter(bases))
   if len(tasks) == 1:
     return tasks[0], (False,)

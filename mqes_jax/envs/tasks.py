@@ -158,7 +158,7 @@ register_task("point_mass", _point_mass, "Pure-JAX 2-D reaching (no physics engi
 def _sparse_point_mass():
   from mqes_jax.envs import sparse
 
-  return sparse.SparseReward(_point_mass(), "point_mass", sparse.threshold("point_mass"))
+  return sparse.SparseReward(_point_mass(), "point_mass", -sparse.POINT_MASS_RADIUS)
 
 
 register_task("sparse_point_mass", _sparse_point_mass,
