@@ -26,7 +26,7 @@ from mqes_jax import losses, replay_buffer
 from mqes_jax.algorithms import get_algorithm
 from mqes_jax.behaviour import make_behaviour_policy
 from mqes_jax.config import TrainConfig
-from mqes_jax.envs import EpisodeState, Task, Transition, check_task_name, make_task
+from mqes_jax.envs import EpisodeState, Task, Transition, check_task_name, make_task, physics_group_size
 from mqes_jax.envs.sparse import reward_variants
 from mqes_jax.envs.time_limit import canonical
 from mqes_jax.networks import Networks, make_networks, pad_outputs, sample_tanh_gaussian, squashed_sample
@@ -403,6 +403,20 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
     state, metrics, own, _ = epoch(state, epoch_index, None)
     return state, _with_eval_return(metrics, run_pending(own, state.task_index))
 
+  # Members per batched physics call: all of them, except for MJX on a CPU (tasks.physics_group_size:
+  # jaxlib's batched LAPACK can deadlock there at large batches), where groups of members run one
+  # after another (``lax.map``), each group vmapped; the work is the same, a CPU being compute-bound.
+  envs_per_member = 1 + config.eval_episodes if config.overlap_evaluation else max(1, config.eval_episodes)
+  member_group = physics_group_size(env_task, envs_per_member)
+
+  def over_members(f, shared_second: bool = True):
+    """``f(state, x)`` over a leading member axis of ``state`` (and of ``x`` unless shared_second)."""
+    if member_group is None:
+      return jax.vmap(f, in_axes=(0, None if shared_second else 0))
+    if shared_second:
+      return lambda states, x: jax.lax.map(lambda s: f(s, x), states, batch_size=member_group)
+    return lambda states, xs: jax.lax.map(lambda a: f(*a), (states, xs), batch_size=member_group)
+
   def run_epochs(states: SeedState, epoch_indices, batched: bool = False):
     """``run_epoch`` over ``epoch_indices`` (shared int32[E]), as one scan. With
     ``config.overlap_evaluation`` each epoch's evaluation is stepped during the next epoch's training
@@ -410,8 +424,8 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
     ``batched``: ``states`` has a leading member axis, vmapped inside the scan over epochs (the
     runner's chunk; vmapping the whole scan instead measured about 4% slower on a 2-core CPU: sac,
     1 seed, 5 benchmark runs each)."""
-    lift = (lambda f: jax.vmap(f, in_axes=(0, None))) if batched else (lambda f: f)
-    each = jax.vmap if batched else (lambda f: f)
+    lift = over_members if batched else (lambda f: f)
+    each = (lambda f: over_members(f, shared_second=False)) if batched else (lambda f: f)
     if not config.overlap_evaluation:
       return jax.lax.scan(lift(run_epoch), states, epoch_indices)
 
@@ -420,7 +434,8 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
       state, metrics, own, pending_result = epoch(state, epoch_index, pending)
       return (state, own), (metrics, pending_result)
 
-    nothing_due = each(lambda s: PendingEvaluation(s.actor_params, s.key, jnp.zeros((), bool)))(states)
+    nothing_due = (jax.vmap if batched else (lambda f: f))(
+        lambda s: PendingEvaluation(s.actor_params, s.key, jnp.zeros((), bool)))(states)
     (states, last), (metrics, pending_results) = jax.lax.scan(lift(body), (states, nothing_due), epoch_indices)
     # pending_results[e] is epoch e-1's evaluation; the last epoch's runs here.
     last_result = each(run_pending)(last, states.task_index)

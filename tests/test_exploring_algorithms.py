@@ -237,3 +237,28 @@ def test_only_a_task_and_its_sparse_variant_share_an_environment():
     grid_members(BASE, [{"task": "ant"}, {"task": "sparse_ant"}])
   with pytest.raises(ValueError, match="every grid point or in none"):
     grid_members(BASE, [{"task": "point_mass"}, {"exploration_ratio": 0.4}])
+
+
+def test_members_stepped_in_groups_follow_their_own_runs(runs, tmp_path, monkeypatch):
+  # On a CPU an MJX program steps its members in groups (lax.map over vmapped groups), since
+  # jaxlib's batched LAPACK can hang there at large batches (tasks.physics_group_size). Forced here
+  # on point_mass, 4 members per group of 6 (a full group and a remainder of 2): each member must
+  # still follow its own run, with evaluation apart and overlapped.
+  import mqes_jax.train as train_module
+  from mqes_jax.envs import CPU_MAX_PHYSICS_BATCH, physics_group_size
+
+  assert physics_group_size("hopper", 11, backend="cpu") == CPU_MAX_PHYSICS_BATCH // 11
+  assert physics_group_size("hopper", 10 * CPU_MAX_PHYSICS_BATCH, backend="cpu") == 1
+  assert physics_group_size("hopper", 11, backend="gpu") is None
+  assert physics_group_size("point_mass", 11, backend="cpu") is None  # no MJX model, no LAPACK
+  with pytest.raises(ValueError, match="unknown task 'hoper'"):
+    physics_group_size("hoper", 11)
+  groups = []
+  monkeypatch.setattr(train_module, "physics_group_size", lambda name, envs: groups.append(envs) or 4)
+  grid = [{"algo": "mqes_g"}, {"algo": "dsac"}, {"algo": "mqes_q"}]
+  for overlap in (False, True):
+    cfg = dataclasses.replace(BASE, algo="dsac", overlap_evaluation=overlap)
+    grouped = train_run(cfg, tmp_path / f"overlap{overlap}", progress=False, grid=grid)
+    _assert_members_follow_own_runs(grouped, runs, ("mqes_g", "mqes_q"),
+                                    ("eval_return", "train_return", "critic_loss", "shift_sigma_norm"))
+  assert sorted(set(groups)) == [BASE.eval_episodes, 1 + BASE.eval_episodes]

@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mqes_jax.envs import sparse
+from mqes_jax.envs.tasks import CPU_MAX_PHYSICS_BATCH
 
 HELP = "calibrate a sparse task's threshold: the 99.9% quantile of its per-step quantity under the untrained policy"
 
@@ -45,12 +46,9 @@ TASK_DEFAULT_EPISODES = {"humanoid": 500, "humanoidstandup": 500}
 
 
 # Environments stepped together (vmapped) at most; the rest of the sample runs as a sequence of
-# such chunks. jaxlib 0.10.2's batched CPU LAPACK kernels (the Cholesky factorisations of MJX's
-# solver and mass matrix) split large batches over XLA's intra-op thread pool and wait on them,
-# which can deadlock that pool when several such calls run at once (seen here: all threads parked
-# in jax::ParallelBatchMap, 0% CPU, forever). Small batches keep to the serial path; see the
-# module docstring.
-MAX_BATCH = 50
+# such chunks, on every backend (the recorded thresholds were made so). Why a cap at all:
+# ``tasks.CPU_MAX_PHYSICS_BATCH``.
+MAX_BATCH = CPU_MAX_PHYSICS_BATCH
 
 
 def _policies_per_chunk(policies: int, per_policy: int) -> int:

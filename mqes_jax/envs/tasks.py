@@ -59,6 +59,28 @@ def check_physics_task(name: str) -> None:
                      f"apply; tasks with one: {', '.join(n for n in task_names() if _TASKS[n].mjx)}")
 
 
+# jaxlib 0.10.2's batched CPU LAPACK kernels (the Cholesky factorisations of MJX's solver and mass
+# matrix) split a large batch over XLA's intra-op thread pool and block a pool thread until it is
+# done; when as many such calls run at once as the pool has threads, nothing is left to do the
+# work, and the program hangs (all threads parked in jax::ParallelBatchMap, 0% CPU, forever). Seen
+# on a 2-core CPU: a 20-member sparse_humanoidstandup program (batch 220) hung on every one of 3
+# tries (2026-12-15), and so did ~1000-environment calibration batches; batches of <= 100 never
+# did. So on a CPU, MJX physics is stepped at most this many environments per batched call.
+CPU_MAX_PHYSICS_BATCH = 50
+
+
+def physics_group_size(name: str, envs_per_member: int, backend: str | None = None) -> int | None:
+  """Members whose environments one batched physics call may step (None: all of them).
+
+  A cap only on a CPU and for an MJX task (``CPU_MAX_PHYSICS_BATCH``); GPUs solve without LAPACK's
+  thread pool, and point_mass has no MJX model."""
+  check_task_name(name)
+  backend = backend or jax.default_backend()
+  if backend != "cpu" or not _TASKS[name].mjx:
+    return None
+  return max(1, CPU_MAX_PHYSICS_BATCH // max(1, envs_per_member))
+
+
 def set_solver(env, iterations: int | None = None, ls_iterations: int | None = None):
   """Sets the MJX solver's iterations and line-search steps of ``env``'s model in place (None: keep)."""
   base = env.unwrapped  # variants are wrappers; the model lives on the innermost Brax env
