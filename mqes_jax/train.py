@@ -164,6 +164,21 @@ def check_member_tasks(task: str, member_tasks) -> tuple[tuple[str, ...], str, t
   return names, env_task, dense
 
 
+def map_in_groups(f: Callable, xs, group: int):
+  """``jax.vmap(f)(xs)`` computed ``group`` members at a time, the groups one after another (a
+  ``lax.map`` of vmapped groups; a smaller last group if ``group`` does not divide the members).
+  Unlike ``lax.map(batch_size=...)`` it takes leaves of size 0 (MJX states have them)."""
+  n = jax.tree.leaves(xs)[0].shape[0]
+  full = n - n % group
+  out = []
+  if full:
+    grouped = jax.tree.map(lambda a: a[:full].reshape((full // group, group) + a.shape[1:]), xs)
+    out.append(jax.tree.map(lambda a: a.reshape((full,) + a.shape[2:]), jax.lax.map(jax.vmap(f), grouped)))
+  if full < n:
+    out.append(jax.vmap(f)(jax.tree.map(lambda a: a[full:], xs)))
+  return out[0] if len(out) == 1 else jax.tree.map(lambda *a: jnp.concatenate(a), *out)
+
+
 def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=None, member_tasks=None) -> Trainer:
   """The training functions of ``config``. ``behaviour_algos`` (default ``(config.algo,)``): the
   algorithms members of one program may explore with, chosen per member by ``behaviour_index``;
@@ -414,8 +429,8 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
     if member_group is None:
       return jax.vmap(f, in_axes=(0, None if shared_second else 0))
     if shared_second:
-      return lambda states, x: jax.lax.map(lambda s: f(s, x), states, batch_size=member_group)
-    return lambda states, xs: jax.lax.map(lambda a: f(*a), (states, xs), batch_size=member_group)
+      return lambda states, x: map_in_groups(lambda s: f(s, x), states, member_group)
+    return lambda states, xs: map_in_groups(lambda a: f(*a), (states, xs), member_group)
 
   def run_epochs(states: SeedState, epoch_indices, batched: bool = False):
     """``run_epoch`` over ``epoch_indices`` (shared int32[E]), as one scan. With

@@ -262,3 +262,15 @@ def test_members_stepped_in_groups_follow_their_own_runs(runs, tmp_path, monkeyp
     _assert_members_follow_own_runs(grouped, runs, ("mqes_g", "mqes_q"),
                                     ("eval_return", "train_return", "critic_loss", "shift_sigma_norm"))
   assert sorted(set(groups)) == [BASE.eval_episodes, 1 + BASE.eval_episodes]
+
+
+def test_map_in_groups_is_vmap_for_any_group_and_empty_leaves():
+  from mqes_jax.train import map_in_groups
+
+  xs = {"x": jnp.arange(7.0), "m": jnp.arange(14.0).reshape(7, 2), "empty": jnp.zeros((7, 0, 3))}
+  f = lambda t: {"y": t["x"] * t["m"].sum(), "empty": t["empty"] + 1.0, "n": t["empty"].shape[0] + t["x"]}
+  want = jax.vmap(f)(xs)
+  for group in (1, 3, 7, 10):
+    got = map_in_groups(f, xs, group)
+    jax.tree.map(lambda a, b: np.testing.assert_array_equal(a, b), got, want)
+    assert jax.tree.map(jnp.shape, got) == jax.tree.map(jnp.shape, want)
