@@ -165,10 +165,15 @@ def check_member_tasks(task: str, member_tasks) -> tuple[tuple[str, ...], str, t
 
 
 def map_in_groups(f: Callable, xs, group: int):
-  """``jax.vmap(f)(xs)`` computed ``group`` members at a time, the groups one after another (a
-  ``lax.map`` of vmapped groups; a smaller last group if ``group`` does not divide the members).
+  """``jax.vmap(f)(xs)`` computed at most ``group`` members at a time, the groups one after another
+  (a ``lax.map`` of vmapped groups). The groups are equal when a divisor of the member count is at
+  least half of ``group`` (one vmapped body to compile); otherwise a smaller last group follows.
   Unlike ``lax.map(batch_size=...)`` it takes leaves of size 0 (MJX states have them)."""
   n = jax.tree.leaves(xs)[0].shape[0]
+  if n <= group:
+    return jax.vmap(f)(xs)
+  divisor = max(d for d in range(1, group + 1) if n % d == 0)
+  group = divisor if 2 * divisor >= group else group
   full = n - n % group
   out = []
   if full:

@@ -270,7 +270,7 @@ def test_map_in_groups_is_vmap_for_any_group_and_empty_leaves():
   xs = {"x": jnp.arange(7.0), "m": jnp.arange(14.0).reshape(7, 2), "empty": jnp.zeros((7, 0, 3))}
   f = lambda t: {"y": t["x"] * t["m"].sum(), "empty": t["empty"] + 1.0, "n": t["empty"].shape[0] + t["x"]}
   want = jax.vmap(f)(xs)
-  for group in (1, 3, 7, 10):
+  for group in (1, 3, 5, 7, 10):  # 7 members: groups 1x7, 3+3+1, 5+2, 7, 7
     got = map_in_groups(f, xs, group)
     jax.tree.map(lambda a, b: np.testing.assert_array_equal(a, b), got, want)
     assert jax.tree.map(jnp.shape, got) == jax.tree.map(jnp.shape, want)
