@@ -13,7 +13,9 @@
 #        numbers in about half the sequential steps; add e.g. "--set physics_iterations=1" here),
 #        CHECKPOINT_S (120; each run also stops itself, checkpointed, 15 s before the deadline after
 #        its last chunk that fits), MPS (1: start NVIDIA's multi-process service first, so the
-#        processes' small kernels can run at once instead of taking turns; not yet measured)
+#        processes' small kernels can run at once instead of taking turns; not yet measured),
+#        PACK_S (60: the archive below is rewritten this often, so a call cut at the device's limit
+#        still returns what had finished), SWEEP_FILE (experiments/table3.toml)
 #
 # Results are those of `mqes-jax sweep`. Seen on an H100 and an H200 (2026-12-14): an MJX step at a
 # few environments is a long chain of small kernels; several processes take turns on the card
@@ -36,6 +38,18 @@ echo "XLA_FLAGS=${XLA_FLAGS:-}" >> "$logs/card.txt"
 nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 15 > "$logs/gpu_util-$(date +%H%M%S).csv" 2>&1 &
 util_pid=$!
 [ "${MPS:-0}" = 1 ] && mps_start && echo "MPS on" | tee -a "$logs/card.txt"
+pack() {  # the small files as one archive, replaced atomically (a cut call returns the last whole one)
+  (cd "$work" && find . \( -name metrics.csv -o -name config.json -o -name summary.json -o -path './logs/*' \
+    -o -path './report/*' \) -type f -size -4M -print0 | tar czf "$OUT/table3.tgz.part" --null -T - \
+    && mv -f "$OUT/table3.tgz.part" "$OUT/table3.tgz")
+}
+# The packer is the archive's only writer: at the end it is told to pack once more and stop.
+rm -f "$work/.runs_done"
+( while :; do
+    for ((i = 0; i < ${PACK_S:-60}; i++)); do [ -e "$work/.runs_done" ] && break; sleep 1; done
+    pack; [ -e "$work/.runs_done" ] && break
+  done ) &
+packer_pid=$!
 pids=()
 left=$(( deadline - ($(date +%s) - start) ))
 for a in $groups; do
@@ -43,7 +57,7 @@ for a in $groups; do
     s=$(date +%s)
     # --stop-after: the sweep stops itself, checkpointed, after the last chunk that fits; timeout
     # is the fallback if a chunk overruns.
-    timeout --signal=TERM "$left" python3 -m mqes_jax.cli sweep experiments/table3.toml --tasks "$tasks" \
+    timeout --signal=TERM "$left" python3 -m mqes_jax.cli sweep "${SWEEP_FILE:-experiments/table3.toml}" --tasks "$tasks" \
       --algos "$a" --share-programs --seeds "$seeds" --out "$work" --no-progress $settings \
       --stop-after $(( left - 15 )) \
       --checkpoint-every "$checkpoint_s" >> "$logs/${tasks//,/_}-${a//,/_}.log" 2>&1
@@ -55,6 +69,5 @@ wait "${pids[@]}"  # the sweeps only: a bare `wait` would also wait for the nvid
 kill $util_pid 2>/dev/null  # (already gone if nvidia-smi could not run)
 [ "${MPS:-0}" = 1 ] && mps_stop
 echo "total wall_s=$(( $(date +%s) - start ))" | tee -a "$logs/walls.txt"
-cd "$work" && find . \( -name metrics.csv -o -name config.json -o -name summary.json -o -path './logs/*' \
-  -o -path './report/*' \) -type f -size -4M -print0 | tar czf "$OUT/table3.tgz" --null -T -
+touch "$work/.runs_done"; wait "$packer_pid"
 ls -la "$OUT/table3.tgz"; tail -n 3 "$logs"/*.log
