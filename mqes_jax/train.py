@@ -164,13 +164,13 @@ def check_member_tasks(task: str, member_tasks) -> tuple[tuple[str, ...], str, t
   return names, env_task, dense
 
 
-def map_in_groups(f: Callable, xs, group: int):
-  """``jax.vmap(f)(xs)`` computed at most ``group`` members at a time, the groups one after another
-  (a ``lax.map`` of vmapped groups). The groups are equal when a divisor of the member count is at
-  least half of ``group`` (one vmapped body to compile); otherwise a smaller last group follows.
-  Unlike ``lax.map(batch_size=...)`` it takes leaves of size 0 (MJX states have them)."""
+def map_in_groups(f: Callable, xs, group: int | None):
+  """``jax.vmap(f)(xs)`` computed at most ``group`` members at a time (None: all at once), the groups
+  one after another (a ``lax.map`` of vmapped groups). The groups are equal when a divisor of the
+  member count is at least half of ``group`` (one vmapped body to compile); otherwise a smaller last
+  group follows. Unlike ``lax.map(batch_size=...)`` it takes leaves of size 0 (MJX states have them)."""
   n = jax.tree.leaves(xs)[0].shape[0]
-  if n <= group:
+  if group is None or n <= group:
     return jax.vmap(f)(xs)
   divisor = max(d for d in range(1, group + 1) if n % d == 0)
   group = divisor if 2 * divisor >= group else group
@@ -425,27 +425,22 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
 
   # Members per batched physics call: all of them, except for MJX on a CPU (tasks.physics_group_size:
   # jaxlib's batched LAPACK can deadlock there at large batches), where groups of members run one
-  # after another (``lax.map``), each group vmapped; the work is the same, a CPU being compute-bound.
+  # after another (``lax.map``), each group vmapped: as fast on a compute-bound CPU (README, Known issues).
   envs_per_member = 1 + config.eval_episodes if config.overlap_evaluation else max(1, config.eval_episodes)
   member_group = physics_group_size(env_task, envs_per_member)
 
-  def over_members(f, shared_second: bool = True):
-    """``f(state, x)`` over a leading member axis of ``state`` (and of ``x`` unless shared_second)."""
-    if member_group is None:
-      return jax.vmap(f, in_axes=(0, None if shared_second else 0))
-    if shared_second:
-      return lambda states, x: map_in_groups(lambda s: f(s, x), states, member_group)
-    return lambda states, xs: map_in_groups(lambda a: f(*a), (states, xs), member_group)
+  def over_members(f):
+    """``f(state, epoch_index)`` over a leading member axis of ``state``, in ``member_group``s."""
+    return lambda states, epoch_index: map_in_groups(lambda s: f(s, epoch_index), states, member_group)
 
   def run_epochs(states: SeedState, epoch_indices, batched: bool = False):
     """``run_epoch`` over ``epoch_indices`` (shared int32[E]), as one scan. With
     ``config.overlap_evaluation`` each epoch's evaluation is stepped during the next epoch's training
     steps (the last one's after the loop): the same evaluations, same keys and same training.
-    ``batched``: ``states`` has a leading member axis, vmapped inside the scan over epochs (the
-    runner's chunk; vmapping the whole scan instead measured about 4% slower on a 2-core CPU: sac,
-    1 seed, 5 benchmark runs each)."""
+    ``batched``: ``states`` has a leading member axis, vmapped (in groups on a CPU, see
+    ``member_group``) inside the scan over epochs (the runner's chunk; vmapping the whole scan
+    instead measured about 4% slower on a 2-core CPU: sac, 1 seed, 5 benchmark runs each)."""
     lift = over_members if batched else (lambda f: f)
-    each = (lambda f: over_members(f, shared_second=False)) if batched else (lambda f: f)
     if not config.overlap_evaluation:
       return jax.lax.scan(lift(run_epoch), states, epoch_indices)
 
@@ -458,7 +453,8 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
         lambda s: PendingEvaluation(s.actor_params, s.key, jnp.zeros((), bool)))(states)
     (states, last), (metrics, pending_results) = jax.lax.scan(lift(body), (states, nothing_due), epoch_indices)
     # pending_results[e] is epoch e-1's evaluation; the last epoch's runs here.
-    last_result = each(run_pending)(last, states.task_index)
+    last_result = (map_in_groups(lambda a: run_pending(*a), (last, states.task_index), member_group) if batched
+                   else run_pending(last, states.task_index))
     return states, _with_eval_return(metrics, jnp.concatenate([pending_results[1:], last_result[None]]))
 
   def eval_begin(key) -> EvaluationEpisodes:
