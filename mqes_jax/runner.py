@@ -269,6 +269,10 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
   record = _run_record(config, grid)
   out = Path(out_dir)
   out.mkdir(parents=True, exist_ok=True)
+  if jax.process_index() == 0:
+    for stale in out.glob(".*.tmp*"):  # an atomic_write_text cut short by a kill: never read, so dropped
+      if stale.is_file():
+        stale.unlink()
   if resume and (out / "summary.json").exists() and _config_matches(out, record):
     log(f"{out}: already finished; skipping")
     return {"summary": json.loads((out / "summary.json").read_text()), "states": None,

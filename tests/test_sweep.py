@@ -156,6 +156,8 @@ def test_sweep_killed_midway_then_rerun_completes_every_cell_once(tmp_path):
   proc.wait()
   assert (out / "point_mass" / "sac" / "summary.json").exists()
   assert not (out / "point_mass" / "dsac" / "summary.json").exists()
+  # a kill can land inside an atomic write; its temporary file must not outlive the rerun
+  (out / "point_mass" / "dsac" / ".metrics.csv.tmp99999999").write_text("seed,epoch\n0,")
 
   done = subprocess.run(_sweep_cmd(path, out), env=_env(), capture_output=True, text=True, timeout=600)
   assert done.returncode == 0, done.stderr[-2000:]
