@@ -38,6 +38,7 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 
 from mqes_jax import paper_results
+from mqes_jax.atomic_files import atomic_path, atomic_write_text
 
 HELP = "learning curves (PNG) and results tables (mean +- std, IQM + bootstrap CI, paper's Table 3) of a run or sweep"
 
@@ -603,14 +604,7 @@ def _write_csv(path: Path, columns: list[str], rows: list[dict]) -> None:
   writer.writeheader()
   for r in rows:
     writer.writerow({k: _csv_value(r.get(k, "")) for k in columns})
-  _atomic_write(path, out.getvalue())
-
-
-def _atomic_write(path: Path, text: str) -> None:
-  tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-  with open(tmp, "w") as f:
-    f.write(text)
-  os.replace(tmp, path)
+  atomic_write_text(path, out.getvalue())
 
 
 WIDE_FIELDS = ("mean", "std", "iqm", "iqm_lo", "iqm_hi", "seeds", "seeds_expected", "steps_min", "steps_max",
@@ -741,7 +735,7 @@ def write_tables(results: list[dict], out: Path, last_epochs: int, bootstrap: in
   if notes:
     lines += ["", "## Notes", ""] + [f"- {r['task']} / {r['label']}: {n}" for r, n in notes]
   paths["results_md"] = out / "results.md"
-  _atomic_write(paths["results_md"], "\n".join(lines) + "\n")
+  atomic_write_text(paths["results_md"], "\n".join(lines) + "\n")
   return paths
 
 
@@ -816,10 +810,9 @@ def plot_task(task: str, cells: list[Cell], results: dict[str, dict], path: Path
   ax.set_ylabel("eval return")
   ax.grid(alpha=0.3)
   fig.tight_layout()
-  tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.png")
-  fig.savefig(tmp, format="png")
+  with atomic_path(path) as tmp:
+    fig.savefig(tmp, format="png")
   plt.close(fig)
-  os.replace(tmp, path)
   return path
 
 

@@ -21,20 +21,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from mqes_jax import replay_buffer
+from mqes_jax.atomic_files import atomic_write_text
 from mqes_jax.config import TrainConfig
 from mqes_jax.train import Trainer, make_trainer
 
 LEADING_COLUMNS = ("seed", "epoch", "env_steps", "eval_return", "train_return")
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-  path = Path(path)
-  tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-  with open(tmp, "w") as f:
-    f.write(text)
-    f.flush()
-    os.fsync(f.fileno())
-  os.replace(tmp, path)
 
 
 def seed_keys(config: TrainConfig) -> jax.Array:

@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mqes_jax.atomic_files import atomic_write_text
 from mqes_jax.envs import sparse
 from mqes_jax.envs.tasks import CPU_MAX_PHYSICS_BATCH
 
@@ -170,11 +171,7 @@ def write_record(record: dict, path: str = sparse.THRESHOLDS_FILE) -> None:
   base = sparse.base_name(record["task"])
   tasks[base] = {k: v for k, v in record.items() if k != "samples"}
   data["tasks"] = {k: tasks[k] for k in sorted(tasks)}
-  tmp = path + ".tmp"
-  with open(tmp, "w") as f:
-    json.dump(data, f, indent=2)
-    f.write("\n")
-  os.replace(tmp, path)
+  atomic_write_text(path, json.dumps(data, indent=2) + "\n")
 
 
 def add_arguments(parser) -> None:

@@ -1,0 +1,35 @@
+"""Atomic file writes: a reader (or a resumed sweep) sees the old file or the new one, never half.
+
+Kept free of JAX so the report and the CLI's fast paths can import it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from pathlib import Path
+from typing import Iterator
+
+
+@contextlib.contextmanager
+def atomic_path(path: Path | str) -> Iterator[Path]:
+  """Yields a temporary path beside `path`; on a clean exit it is synced and renamed onto `path`.
+
+  The temporary name is `.NAME.tmpPID` + suffix (a hidden file in the same folder, so the rename
+  is atomic); a write cut short by a kill leaves only that, which `runner.train_run` drops.
+  """
+  path = Path(path)
+  tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
+  try:
+    yield tmp
+    with open(tmp, "rb") as f:  # the data reaches the disk before the name points at it
+      os.fsync(f.fileno())
+    os.replace(tmp, path)
+  finally:
+    if tmp.exists():
+      tmp.unlink()
+
+
+def atomic_write_text(path: Path | str, text: str) -> None:
+  with atomic_path(path) as tmp:
+    tmp.write_text(text)
