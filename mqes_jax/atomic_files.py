@@ -10,16 +10,18 @@ import os
 from pathlib import Path
 from typing import Iterator
 
+_TMP_MARK = ".tmp"  # temporaries are named ".STEM.tmpPID.SUFFIX"
+
 
 @contextlib.contextmanager
 def atomic_path(path: Path | str) -> Iterator[Path]:
   """Yields a temporary path beside `path`; on a clean exit it is synced and renamed onto `path`.
 
-  The temporary name is `.NAME.tmpPID` + suffix (a hidden file in the same folder, so the rename
-  is atomic); a write cut short by a kill leaves only that, which `runner.train_run` drops.
+  The temporary is `.STEM.tmpPID.SUFFIX` (a hidden file in the same folder, so the rename
+  is atomic); a write cut short by a kill leaves only that, which `remove_stale_temporaries` drops.
   """
   path = Path(path)
-  tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
+  tmp = path.with_name(f".{path.stem}{_TMP_MARK}{os.getpid()}{path.suffix}")
   try:
     yield tmp
     with open(tmp, "rb") as f:  # the data reaches the disk before the name points at it
@@ -33,3 +35,13 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
 def atomic_write_text(path: Path | str, text: str) -> None:
   with atomic_path(path) as tmp:
     tmp.write_text(text)
+
+
+def remove_stale_temporaries(folder: Path | str) -> None:
+  """Deletes the temporaries in ``folder`` that killed writes left (never read, so nothing is lost).
+
+  Call it only where no other process is writing into ``folder``.
+  """
+  for stale in Path(folder).glob(f".*{_TMP_MARK}*"):
+    if stale.is_file():
+      stale.unlink()

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mqes_jax import replay_buffer
-from mqes_jax.atomic_files import atomic_write_text
+from mqes_jax.atomic_files import atomic_write_text, remove_stale_temporaries
 from mqes_jax.config import TrainConfig
 from mqes_jax.train import Trainer, make_trainer
 
@@ -260,10 +260,8 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
   record = _run_record(config, grid)
   out = Path(out_dir)
   out.mkdir(parents=True, exist_ok=True)
-  if jax.process_index() == 0:
-    for stale in out.glob(".*.tmp*"):  # an atomic_write_text cut short by a kill: never read, so dropped
-      if stale.is_file():
-        stale.unlink()
+  if jax.process_index() == 0:  # the one writer of the run's files
+    remove_stale_temporaries(out)
   if resume and (out / "summary.json").exists() and _config_matches(out, record):
     log(f"{out}: already finished; skipping")
     return {"summary": json.loads((out / "summary.json").read_text()), "states": None,
