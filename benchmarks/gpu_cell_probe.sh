@@ -2,7 +2,8 @@
 # What decides whether a Table 3 cell fits the device's time (device tool, one call of ~9 min):
 # the time per sequential step of the 40-member ant+sparse_ant program (per-chunk log lines), and the
 # MJX step at the batch sizes a one-task (220 = 20 members x 11 environments) or two-task (440)
-# program calls, with each task's own solver settings and with the line-search cap.
+# program calls, with each task's own solver settings and with the line-search cap, and at 600 (a
+# two-task program with num_envs=5: 40 members x 15 environments).
 #
 #   bash benchmarks/gpu_cell_probe.sh      (carry .whl; env: SWEEP_S, 170: seconds for the ant sweep;
 #        BUDGET_S, 540: a benchmark that could end past this many seconds from the start is skipped)
@@ -27,10 +28,10 @@ bench() {  # TASK BATCHES TAG [FLAGS...]
     | sed "s/^/$task $tag: /" | tee -a "$log"
 }
 bench ant 220,440 own
-bench hopper 220,440 own
+bench hopper 220,440,600 own
 bench hopper 220,440 ls4 --physics-ls-iterations 4
 bench humanoidstandup 220 own
-bench walker2d 220,440 own
+bench walker2d 220,440,600 own
 echo "total wall_s=$(( $(date +%s) - s ))" | tee -a "$log"
 (cd "$work" && find . -type f \( -name '*.json' -o -name '*.csv' -o -name '*.md' -o -name '*.log' \) -size -4M -print0 \
   | tar czf "$out/probe.tgz" --null -T -)

@@ -59,7 +59,9 @@ class TrainConfig:
   episode_length: int = 100
   """Time limit of an episode (paper: 100). Truncation is bootstrapped through, not terminal."""
   steps_per_epoch: int = 100
-  """Environment steps (= gradient steps) between evaluations (paper: 100)."""
+  """Environment steps (= gradient steps) between evaluations (paper: 100); counted over all of a seed's num_envs environments."""
+  num_envs: int = 1
+  """Environments each seed steps at once (paper: 1). Each loop iteration takes one step in every one of them, then num_envs gradient steps, so there is still one gradient step per environment step, but the behaviour policy changes every num_envs steps instead of every step. A deviation from the paper's protocol (`mqes-jax report` names such runs as a task of their own, e.g. `hopper [num_envs=4]`), worth it where a physics call is latency-bound (a GPU): a run takes num_envs times fewer sequential steps. steps_per_epoch must be a multiple of it."""
   warmup_steps: Optional[int] = None
   """Steps collected with the untrained, unshifted policy before updates start (rounded up to whole epochs). None: min(10000, steps // 10)."""
   batch_size: int = 256
@@ -93,6 +95,11 @@ class TrainConfig:
     return self.steps // self.steps_per_epoch
 
   @property
+  def iterations_per_epoch(self) -> int:
+    """Sequential loop iterations per epoch (each steps all num_envs environments once)."""
+    return self.steps_per_epoch // self.num_envs
+
+  @property
   def warmup_epochs(self) -> int:
     warmup = min(10_000, self.steps // 10) if self.warmup_steps is None else self.warmup_steps
     return -(-warmup // self.steps_per_epoch)
@@ -122,19 +129,25 @@ class TrainConfig:
       if not isinstance(value, int) or value < 1:
         raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
 
-    for name in ("steps", "seeds", "episode_length", "steps_per_epoch", "batch_size",
+    for name in ("steps", "seeds", "episode_length", "steps_per_epoch", "num_envs", "batch_size",
                  "num_quantiles", "eval_episodes", "eval_every", "epochs_per_chunk"):
       positive(name)
     if self.steps % self.steps_per_epoch:
       raise ValueError(
           f"steps must be a multiple of steps_per_epoch ({self.steps_per_epoch}), got {self.steps}; "
           f"e.g. {max(1, round(self.steps / self.steps_per_epoch)) * self.steps_per_epoch}")
+    if self.steps_per_epoch % self.num_envs:
+      raise ValueError(
+          f"steps_per_epoch must be a multiple of num_envs ({self.num_envs}), got {self.steps_per_epoch}; "
+          f"e.g. {max(1, round(self.steps_per_epoch / self.num_envs)) * self.num_envs}")
     if not isinstance(self.overlap_evaluation, bool):
       raise ValueError(f"overlap_evaluation must be true or false, got {self.overlap_evaluation!r}")
-    if self.overlap_evaluation and self.episode_length > self.steps_per_epoch:
+    if self.overlap_evaluation and self.episode_length > self.iterations_per_epoch:
       raise ValueError(
-          f"overlap_evaluation needs episode_length <= steps_per_epoch (an evaluation must fit in one epoch), "
-          f"got episode_length={self.episode_length}, steps_per_epoch={self.steps_per_epoch}")
+          f"overlap_evaluation needs episode_length <= steps_per_epoch / num_envs (an evaluation must fit in "
+          f"one epoch's loop iterations), got episode_length={self.episode_length}, steps_per_epoch="
+          f"{self.steps_per_epoch}, num_envs={self.num_envs}; e.g. steps_per_epoch="
+          f"{self.episode_length * self.num_envs}")
     if self.warmup_steps is not None and not 0 <= self.warmup_steps <= self.steps:
       raise ValueError(f"warmup_steps must be in [0, steps={self.steps}], got {self.warmup_steps}")
     for name in PHYSICS_FIELDS:

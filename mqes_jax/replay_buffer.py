@@ -1,7 +1,8 @@
 """A functional ring replay buffer: pure ``init / add / sample`` over a pytree state.
 
 Insert writes one row in place (``dynamic_update_slice`` at the write index: O(1), never a roll
-or a copy of the storage, provided the caller donates the state under jit). Sampling draws
+or a copy of the storage, provided the caller donates the state under jit); ``add_batch`` scatters
+a few rows the same way. Sampling draws
 uniformly from the filled rows only. Written for one seed; ``jax.vmap`` gives one buffer per seed.
 """
 
@@ -53,6 +54,25 @@ def add(state: BufferState, item: Any) -> BufferState:
       data=data,
       insert_index=(index + 1) % capacity,
       size=jnp.minimum(state.size + 1, capacity),
+  )
+
+
+def add_batch(state: BufferState, items: Any) -> BufferState:
+  """Writes the rows of ``items`` (a leading axis of n <= capacity) as n successive ``add`` calls
+  would: rows insert_index, insert_index + 1, ... modulo capacity (a scatter of n rows)."""
+  n = jax.tree.leaves(items)[0].shape[0]
+  capacity = state.capacity
+  if n > capacity:
+    raise ValueError(f"add_batch of {n} rows into a buffer of capacity {capacity}")
+  chex.assert_trees_all_equal_shapes_and_dtypes(
+      jax.tree.map(lambda x: x[0], state.data), jax.tree.map(lambda x: x[0], items)
+  )
+  rows = (state.insert_index + jnp.arange(n, dtype=jnp.int32)) % capacity
+  data = jax.tree.map(lambda store, x: store.at[rows].set(x, unique_indices=True), state.data, items)
+  return BufferState(
+      data=data,
+      insert_index=(state.insert_index + n) % capacity,
+      size=jnp.minimum(state.size + n, capacity),
   )
 
 

@@ -54,6 +54,10 @@ IGNORED_CONFIG_FIELDS = frozenset({"seed", "seeds", "epochs_per_chunk", "overlap
 PHYSICS_FIELDS = ("physics_iterations", "physics_ls_iterations")
 """``mqes_jax.config.PHYSICS_FIELDS``, spelled here so that the report imports no JAX (a test keeps them equal)."""
 
+PROTOCOL_FIELDS = {"num_envs": 1}
+"""Settings that change the paper's protocol (with its value): named in the task like the physics."""
+TASK_FIELDS = PHYSICS_FIELDS + tuple(PROTOCOL_FIELDS)
+
 ALGO_ORDER = ("sac", "dsac", "oac", "doac", "mqes_g", "mqes_q")
 
 
@@ -433,7 +437,7 @@ def load_cells(root: str | os.PathLike, skip: Iterable[str | os.PathLike] = (),
   cells: dict[tuple, Cell] = {}
   for (task, algo), group in by_pair.items():
     keys = list(dict.fromkeys(k for u in group for k in list(u[1]) + u[4]
-                              if k not in ("task", "algo") + PHYSICS_FIELDS))
+                              if k not in ("task", "algo") + TASK_FIELDS))
     forced_any = {k for u in group for k in u[4]}
     label_keys = [k for k in keys if k in forced_any or (
         k not in ignore and len({_value_text(u[1].get(k, _MISSING)) for u in group}) > 1)]
@@ -464,9 +468,12 @@ def load_cells(root: str | os.PathLike, skip: Iterable[str | os.PathLike] = (),
 
 
 def _task_of(flat: dict) -> str:
-  """The task a run reports under: its task name, plus the physics settings it changed, e.g.
-  ``"hopper [physics_ls_iterations=4]"`` (compared with the paper's hopper row, named so in every table)."""
+  """The task a run reports under: its task name, plus the physics and protocol settings it changed,
+  e.g. ``"hopper [physics_ls_iterations=4]"`` or ``"hopper [num_envs=4]"`` (compared with the paper's
+  hopper row, named so in every table)."""
   changed = [f"{k}={_value_text(flat[k])}" for k in PHYSICS_FIELDS if flat.get(k) not in (None, "", "None")]
+  changed += [f"{k}={_value_text(flat[k])}" for k, paper in PROTOCOL_FIELDS.items()
+              if flat.get(k) not in (None, "", "None") and _value_text(flat[k]) != _value_text(paper)]
   return flat["task"] + (f" [{', '.join(changed)}]" if changed else "")
 
 

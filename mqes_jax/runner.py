@@ -314,7 +314,8 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
     chunk_s = max(chunk_s, this_chunk_s)
     if not progress:  # logs (e.g. a device run's) keep the time of one sequential step, chunk by chunk
       log(f"epochs {epoch}-{epoch + chunk_epochs}{' (warm-up)' if epoch + chunk_epochs <= config.warmup_epochs else ''}: "
-          f"{this_chunk_s:.1f}s, {1e3 * this_chunk_s / (chunk_epochs * config.steps_per_epoch):.2f} ms per step")
+          f"{this_chunk_s:.1f}s, {1e3 * this_chunk_s / (chunk_epochs * config.iterations_per_epoch):.2f} ms per step"
+          + (f" (of {config.num_envs} environments each)" if config.num_envs > 1 else ""))
     rows.extend(metrics_rows(metrics, members, epoch))
     if jax.process_index() == 0:
       atomic_write_text(out / "metrics.csv", rows_to_csv(rows))

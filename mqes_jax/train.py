@@ -1,7 +1,8 @@
 """The one training loop: ``make_train(config) -> train(key)``, pure and compiled whole.
 
 An epoch is ``steps_per_epoch`` environment steps, each followed by one gradient step (none during
-warm-up), then a deterministic evaluation. Everything, environment included, is inside one
+warm-up), then a deterministic evaluation (with ``num_envs`` > 1, a loop iteration steps that many
+environments, then takes that many gradient steps). Everything, environment included, is inside one
 program; seeds are a ``jax.vmap`` over keys. Algorithms plug in two things: the critic's loss
 (scalar or quantile) and the behaviour policy.
 
@@ -14,7 +15,6 @@ environment calls, which is what a latency-bound GPU step costs.
 
 from __future__ import annotations
 
-import math
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -251,7 +251,7 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
         critic_opt_state=_adam_init(critic_params, learning.learning_rate),
         alpha_opt_state=_adam_init(log_alpha, learning.learning_rate),
         buffer=replay_buffer.init(transition_spec, config.capacity),
-        env=task.reset(k_env),
+        env=task.reset(k_env) if num_envs == 1 else jax.vmap(task.reset)(jax.random.split(k_env, num_envs)),
         key=k_loop,
         learning=learning,
         exploration=exploration,
@@ -319,14 +319,59 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
     return state, metrics
 
   # -- one environment step (+ one gradient step when learning) -------------------------------------
-  def env_step(state: SeedState, learn, fresh, evaluation=None):
-    """One environment step (resetting to ``fresh`` if the episode ends), then one gradient step if
-    ``learn`` (an unbatched bool: a real branch). ``evaluation``: ``(actor_params, episodes, active)``
-    evaluation episodes stepped in the same batched environment call (latency: one call, not two);
-    returns them advanced as a third output."""
-    key, k_act, k_update = jax.random.split(state.key, 3)
-    obs = state.env.obs
+  # With num_envs > 1 a seed's episode state, actions and transitions carry a leading axis of
+  # num_envs; with 1 they carry none (the paper's protocol, unchanged).
+  num_envs = config.num_envs
+  per_env = (lambda f: f) if num_envs == 1 else jax.vmap
+  step_own = step_env if num_envs == 1 else jax.vmap(step_env, in_axes=(0, 0, None))
 
+  def env_step(state: SeedState, learn, fresh, evaluation=None):
+    """One environment step in each of the seed's environments (resetting to ``fresh`` where an
+    episode ends), then as many gradient steps if ``learn`` (an unbatched bool: a real branch).
+    ``evaluation``: ``(actor_params, episodes, active)`` evaluation episodes stepped in the same
+    batched environment call (latency: one call, not two); returns them advanced as a third output."""
+    key, k_act, k_update = jax.random.split(state.key, 3)
+    if num_envs == 1:
+      action, diagnostics = behaviour_action(state, learn, state.env.obs, k_act)
+    else:  # the diagnostics of all environments' steps, averaged with the epoch's
+      action, diagnostics = jax.vmap(behaviour_action, in_axes=(None, None, 0, 0))(
+          state, learn, state.env.obs, jax.random.split(k_act, num_envs))
+    if evaluation is None:  # = task.step_to(state.env, action, fresh), with the member's reward
+      stepped = step_own(state.env.env_state, action, state.task_index)
+    else:
+      eval_params, episodes, active = evaluation
+      own = state.env.env_state if num_envs > 1 else jax.tree.map(lambda a: a[None], state.env.env_state)
+      both = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), own, episodes.env_state)
+      actions = jnp.concatenate([action.reshape((-1,) + action.shape[-1:]), eval_action(eval_params, episodes)])
+      stepped = jax.vmap(step_env, in_axes=(0, 0, None))(both, actions, state.task_index)
+      episodes = eval_record(episodes, jax.tree.map(lambda x: x[num_envs:], stepped), active)
+      stepped = jax.tree.map(lambda x: x[0] if num_envs == 1 else x[:num_envs], stepped)
+    env, transition, info = per_env(task.advance)(state.env, action, stepped, fresh)
+    add = replay_buffer.add if num_envs == 1 else replay_buffer.add_batch
+    state = state.replace(env=env, key=key, env_steps=state.env_steps + num_envs,
+                          buffer=add(state.buffer, transition))
+
+    def learn_step(state, k_update):
+      k_sample, k = jax.random.split(k_update)
+      return update(state, replay_buffer.sample(state.buffer, k_sample, config.batch_size), k)
+
+    def learn_steps(state):  # one gradient step per environment step, one after another
+      if num_envs == 1:
+        return learn_step(state, k_update)
+      return jax.lax.scan(learn_step, state, jax.random.split(k_update, num_envs))
+
+    def skip_steps(state):
+      return state, {k: jnp.full(() if num_envs == 1 else (num_envs,), jnp.nan) for k in UPDATE_METRICS}
+
+    state, update_metrics = jax.lax.cond(learn, learn_steps, skip_steps, state)
+    step_metrics = dict(done=info.done, episode_return=info.episode_return, **update_metrics, **diagnostics)
+    if evaluation is None:
+      return state, step_metrics
+    return state, step_metrics, episodes
+
+  def behaviour_action(state: SeedState, learn, obs, k_act):
+    """The member's behaviour action at ``obs`` (exploring if ``learn``, else warm-up) and its
+    exploration diagnostics."""
     args = (state.actor_params, state.critic_params, obs, k_act, state.exploration)
 
     def explore(_):
@@ -348,32 +393,7 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
       diagnostics = jax.eval_shape(explore, None)[1]
       return squashed_sample(*nets.actor_apply(state.actor_params, obs), k_act), _nan_like(diagnostics)
 
-    action, diagnostics = jax.lax.cond(learn, explore, warm_up, None)
-    if evaluation is None:  # = task.step_to(state.env, action, fresh), with the member's reward
-      env, transition, info = task.advance(state.env, action, step_env(state.env.env_state, action, state.task_index),
-                                           fresh)
-    else:
-      eval_params, episodes, active = evaluation
-      both = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), state.env.env_state, episodes.env_state)
-      actions = jnp.concatenate([action[None], eval_action(eval_params, episodes)])
-      stepped = jax.vmap(step_env, in_axes=(0, 0, None))(both, actions, state.task_index)
-      env, transition, info = task.advance(state.env, action, jax.tree.map(lambda x: x[0], stepped), fresh)
-      episodes = eval_record(episodes, jax.tree.map(lambda x: x[1:], stepped), active)
-    state = state.replace(env=env, key=key, env_steps=state.env_steps + 1,
-                          buffer=replay_buffer.add(state.buffer, transition))
-
-    def learn_step(state):
-      k_sample, k = jax.random.split(k_update)
-      return update(state, replay_buffer.sample(state.buffer, k_sample, config.batch_size), k)
-
-    def skip_step(state):
-      return state, {k: jnp.full((), jnp.nan) for k in UPDATE_METRICS}
-
-    state, update_metrics = jax.lax.cond(learn, learn_step, skip_step, state)
-    step_metrics = dict(done=info.done, episode_return=info.episode_return, **update_metrics, **diagnostics)
-    if evaluation is None:
-      return state, step_metrics
-    return state, step_metrics, episodes
+    return jax.lax.cond(learn, explore, warm_up, None)
 
   def epoch(state: SeedState, epoch_index, pending: PendingEvaluation | None):
     """One epoch of training steps; if ``pending`` is given, its evaluation episodes are stepped in
@@ -383,22 +403,25 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
     key, k_resets = jax.random.split(state.key)
     # The initial states of this epoch's resets, drawn in one batched call rather than one per step
     # (on a GPU a reset costs as much latency as a step). At most one episode ends per step, so the
-    # k-th reset of the epoch takes row k: every reset is still a fresh, independent draw.
+    # k-th reset of the epoch takes row k: every reset is still a fresh, independent draw. With
+    # num_envs > 1, environment i of iteration t takes row t * num_envs + i instead.
     resets = jax.vmap(task.reset)(jax.random.split(k_resets, config.steps_per_epoch))
+    if num_envs > 1:
+      resets = jax.tree.map(lambda x: x.reshape((config.iterations_per_epoch, num_envs) + x.shape[1:]), resets)
     episodes_in_flight = None if pending is None else eval_begin(pending.key)
 
     def step(carry, t):
       s, used, ev = carry
-      fresh = jax.tree.map(lambda x: x[used], resets)
+      fresh = jax.tree.map(lambda x: x[used if num_envs == 1 else t], resets)
       if pending is None:
         s, m = env_step(s, learn, fresh)
-      else:  # eval episodes last episode_length <= steps_per_epoch steps; later steps are not counted
+      else:  # eval episodes last episode_length <= iterations_per_epoch steps; later steps are not counted
         s, m, ev = env_step(s, learn, fresh, (pending.actor_params, ev, pending.due & (t < config.episode_length)))
-      return (s, used + m["done"].astype(jnp.int32), ev), m
+      return (s, used + jnp.sum(m["done"]).astype(jnp.int32), ev), m
 
     (state, _, episodes_in_flight), m = jax.lax.scan(
         step, (state.replace(key=key), jnp.int32(0), episodes_in_flight),
-        jnp.arange(config.steps_per_epoch, dtype=jnp.int32))
+        jnp.arange(config.iterations_per_epoch, dtype=jnp.int32))
     done = m.pop("done")
     returns = m.pop("episode_return")
     episodes = jnp.sum(done)
@@ -426,7 +449,7 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
   # Members per batched physics call: all of them, except for MJX on a CPU (tasks.physics_group_size:
   # jaxlib's batched LAPACK can deadlock there at large batches), where groups of members run one
   # after another (``lax.map``), each group vmapped: as fast on a compute-bound CPU (README, Known issues).
-  envs_per_member = 1 + config.eval_episodes if config.overlap_evaluation else max(1, config.eval_episodes)
+  envs_per_member = num_envs + config.eval_episodes if config.overlap_evaluation else max(num_envs, config.eval_episodes)
   member_group = physics_group_size(env_task, envs_per_member)
 
   def over_members(f):

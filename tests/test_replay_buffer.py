@@ -21,6 +21,18 @@ def test_wraps_around_overwriting_oldest():
   assert int(state.size) == 4 and int(state.insert_index) == 2
 
 
+def test_add_batch_equals_successive_adds_across_the_wrap():
+  # 3 rows at a time into 5 rows: the third batch wraps; each must match adding its rows one by one.
+  batched = rb.init(_item(0), capacity=5)
+  add_batch = jax.jit(rb.add_batch)
+  for t in range(3):
+    batched = add_batch(batched, jax.vmap(_item)(jnp.arange(3) + 3.0 * t + 1))
+  one_by_one = _fill(rb.init(_item(0), capacity=5), range(1, 10))
+  jax.tree.map(np.testing.assert_array_equal, batched, one_by_one)
+  np.testing.assert_array_equal(batched.data["r"], [6, 7, 8, 9, 5])
+  assert int(batched.size) == 5 and int(batched.insert_index) == 4
+
+
 def test_samples_only_filled_rows():
   state = _fill(rb.init(_item(0), capacity=100), [7, 8, 9])
   batch = rb.sample(state, jax.random.key(0), 2000)

@@ -454,18 +454,23 @@ def test_orderings_section(sweep):
 
 
 def test_changed_physics_is_reported_as_a_task_of_its_own(tmp_path):
-  # hopper with the task's own solver, and all four algorithms again with the line search capped
+  # hopper with the task's own solver and the paper's one environment per seed, all four algorithms
+  # again with the line search capped, and again with 4 environments per seed
   for algo, base in (("sac", 10.0), ("dsac", 20.0), ("mqes_g", 30.0), ("mqes_q", 40.0)):
     scores = {s: base + s for s in range(5)}
     write_run(tmp_path / f"own_{algo}", make_config("hopper", algo, physics_iterations=None,
-                                                    physics_ls_iterations=None), scores)
+                                                    physics_ls_iterations=None, num_envs=1), scores)
     write_run(tmp_path / f"ls4_{algo}", make_config("hopper", algo, physics_ls_iterations=4),
               {s: v + 100.0 for s, v in scores.items()})
+    write_run(tmp_path / f"ne4_{algo}", make_config("hopper", algo, num_envs=4),
+              {s: v + 200.0 for s, v in scores.items()})
   result = rp.report(tmp_path, last_epochs=2, bootstrap=100, plots=False)
   cells = {(r["task"], r["label"]): r for r in result["cells"]}
   variant = "hopper [physics_ls_iterations=4]"
-  assert set(cells) == {(t, a) for t in ("hopper", variant) for a in ("sac", "dsac", "mqes_g", "mqes_q")}
+  protocol = "hopper [num_envs=4]"
+  assert set(cells) == {(t, a) for t in ("hopper", variant, protocol) for a in ("sac", "dsac", "mqes_g", "mqes_q")}
   assert cells[(variant, "sac")]["mean"] == pytest.approx(cells[("hopper", "sac")]["mean"] + 100.0)
+  assert cells[(protocol, "sac")]["mean"] == pytest.approx(cells[("hopper", "sac")]["mean"] + 200.0)
   # the paper's hopper row sits beside both, and the orderings are judged within each task
   assert cells[(variant, "mqes_g")]["paper_mean"] == cells[("hopper", "mqes_g")]["paper_mean"] is not None
   verdicts = {(o["task"], o["claim"]): o["verdict"] for o in rp.orderings(result["cells"], reps=200)}

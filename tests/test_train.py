@@ -23,9 +23,9 @@ def _final_eval(rows, last=5):
   return float(np.mean(ev[-last:])), float(np.mean(ev[:5]))
 
 
-@pytest.mark.parametrize("algo", ["sac", "dsac"])
-def test_learns_point_mass_past_threshold(algo, tmp_path):
-  result = train_run(TrainConfig(algo=algo, seeds=1, **LEARN), tmp_path, progress=False)
+@pytest.mark.parametrize("algo, num_envs", [("sac", 1), ("dsac", 1), ("sac", 4)])
+def test_learns_point_mass_past_threshold(algo, num_envs, tmp_path):
+  result = train_run(TrainConfig(algo=algo, seeds=1, num_envs=num_envs, **LEARN), tmp_path, progress=False)
   final, first = _final_eval(result["rows"])
   assert first < -70.0, first  # the untrained policy really is bad
   assert final > LEARNING_THRESHOLD, (algo, final)
@@ -149,3 +149,54 @@ def test_overlapped_evaluation_equals_the_separate_loop(vmapped_run, tmp_path):
 def test_overlapped_evaluation_needs_episodes_within_an_epoch():
   with pytest.raises(ValueError, match="episode_length <= steps_per_epoch.*episode_length=200"):
     dataclasses.replace(SMALL, overlap_evaluation=True, episode_length=200).validate()
+
+
+# Four environments per seed: 25 loop iterations per 100-step epoch, 20-step episodes, so that each
+# evaluation fits in one epoch's iterations (overlapped).
+MULTI_ENV = dataclasses.replace(SMALL, num_envs=4, episode_length=20, seeds=2)
+
+
+@pytest.fixture(scope="module")
+def multi_env_run(tmp_path_factory):
+  return train_run(dataclasses.replace(MULTI_ENV, overlap_evaluation=True), tmp_path_factory.mktemp("multi_env"),
+                   progress=False)
+
+
+def test_num_envs_steps_each_environment_then_as_many_gradient_steps(multi_env_run):
+  states = multi_env_run["states"]
+  cfg = MULTI_ENV
+  np.testing.assert_array_equal(states.env_steps, cfg.steps)
+  np.testing.assert_array_equal(states.grad_steps, cfg.steps - cfg.warmup_epochs * cfg.steps_per_epoch)
+  # Iteration t writes rows 4t..4t+3, environment i at row 4t+i. Each environment's stored steps
+  # chain (next_obs = the next obs) except where its 20-step episode ended: there the next row
+  # starts from a fresh reset, and the stored next_obs is the true one, not the reset one.
+  data = jax.tree.map(np.asarray, states.buffer.data)
+  iterations = cfg.steps // cfg.num_envs
+  obs = data.obs.reshape(cfg.seeds, iterations, cfg.num_envs, -1)
+  next_obs = data.next_obs.reshape(cfg.seeds, iterations, cfg.num_envs, -1)
+  chained = np.all(np.isclose(next_obs[:, :-1], obs[:, 1:]), axis=-1)  # [seed, t, env]
+  ends = (np.arange(iterations - 1) + 1) % cfg.episode_length == 0
+  assert chained[:, ~ends].all()
+  assert not chained[:, ends].any()
+  # the environments are not copies of one another: four different initial states per seed
+  assert all(len({tuple(np.round(o, 6)) for o in obs[s, 0]}) == cfg.num_envs for s in range(cfg.seeds))
+  rows = [r for r in multi_env_run["rows"] if r["seed"] == cfg.seed]
+  assert [r["env_steps"] for r in rows] == [cfg.steps_per_epoch * (e + 1) for e in range(cfg.num_epochs)]
+  assert all(np.isfinite(r["critic_loss"]) for r in rows[cfg.warmup_epochs:])
+
+
+def test_num_envs_overlapped_evaluation_equals_the_separate_loop(multi_env_run, tmp_path):
+  separate = train_run(MULTI_ENV, tmp_path, progress=False)
+  assert len(separate["rows"]) == len(multi_env_run["rows"]) == MULTI_ENV.num_epochs * MULTI_ENV.seeds
+  for a, b in zip(separate["rows"], multi_env_run["rows"]):
+    for k in ("critic_loss", "train_return", "eval_return"):
+      np.testing.assert_allclose(b[k], a[k], rtol=1e-5, atol=1e-6, err_msg=f"{k} at epoch {a['epoch']}")
+
+
+def test_num_envs_must_divide_the_epoch_and_fit_an_overlapped_evaluation():
+  with pytest.raises(ValueError, match="steps_per_epoch must be a multiple of num_envs \\(3\\), got 100; e.g. 99"):
+    dataclasses.replace(SMALL, num_envs=3).validate()
+  with pytest.raises(ValueError, match="steps_per_epoch / num_envs.*e.g. steps_per_epoch=400"):
+    dataclasses.replace(SMALL, num_envs=4, overlap_evaluation=True).validate()
+  with pytest.raises(ValueError, match="num_envs must be an integer >= 1, got 0"):
+    dataclasses.replace(SMALL, num_envs=0).validate()
