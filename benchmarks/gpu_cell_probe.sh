@@ -6,7 +6,8 @@
 # two-task program with num_envs=5: 40 members x 15 environments).
 #
 #   bash benchmarks/gpu_cell_probe.sh      (carry .whl; env: SWEEP_S, 170: seconds for the ant sweep;
-#        BUDGET_S, 540: a benchmark that could end past this many seconds from the start is skipped)
+#        BUDGET_S, 540: a benchmark that could end past this many seconds from the start is skipped;
+#        SWEEP_SETTINGS: more --set flags for the sweep, e.g. "--set num_envs=5 --set steps_per_epoch=500")
 #
 # Writes $OUT/probe.txt (every timing line) and $OUT/probe.tgz (the sweep's files, the bench JSON).
 set -u
@@ -16,7 +17,7 @@ out=${OUT:-/tmp}; log=$out/probe.txt; work=/tmp/probe; mkdir -p "$work"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$log"
 s=$(date +%s)
 timeout "${SWEEP_S:-170}" python3 -m mqes_jax.cli sweep experiments/table3.toml --tasks ant,sparse_ant --share-programs \
-  --steps 20000 --set warmup_steps=2500 --set overlap_evaluation=true --set epochs_per_chunk=10 \
+  --steps 20000 --set warmup_steps=2500 --set overlap_evaluation=true --set epochs_per_chunk=10 ${SWEEP_SETTINGS:-} \
   --out "$work/sweep" --no-progress --checkpoint-every 100000 > "$work/sweep.log" 2>&1
 echo "ant sweep rc=$? wall_s=$(( $(date +%s) - s ))" | tee -a "$log"
 grep -E "compil|epochs [0-9]+-[0-9]+|rror" "$work/sweep.log" | tail -n 25 | tee -a "$log"
