@@ -337,7 +337,8 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
   if epoch < config.num_epochs:  # stopped on purpose (max_chunks, stop_at): keep the newest state
     if checkpoint.latest_epoch(out) != epoch:
       checkpoint.save(out, epoch, states)
-    return {"summary": None, "states": states, "rows": rows, "trainer": trainer, "skipped": False}
+    return {"summary": None, "states": states, "rows": rows, "trainer": trainer, "skipped": False,
+            "compile_s": compile_s}
 
   final = {}
   for r in rows:
@@ -360,4 +361,5 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
   }
   if jax.process_index() == 0:
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
-  return {"summary": summary, "states": states, "rows": rows, "trainer": trainer, "skipped": False}
+  return {"summary": summary, "states": states, "rows": rows, "trainer": trainer, "skipped": False,
+          "compile_s": compile_s}

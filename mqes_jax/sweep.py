@@ -155,7 +155,9 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
 def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s: float | None = 300.0,
               stop_at: float | None = None) -> dict:
   """Runs the cells in order (finished ones are skipped, interrupted ones resume). ``stop_at``: a
-  wall-clock deadline (``time.time()``); cells stop checkpointed before it, later cells wait."""
+  wall-clock deadline (``time.time()``); cells stop checkpointed before it, later cells wait. A cell
+  is not started once its compile, assumed as long as the last compile, would end past it (a
+  compile cut at the deadline is lost device time)."""
   from mqes_jax.report import report
   from mqes_jax.runner import train_run
 
@@ -164,15 +166,20 @@ def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s
   steps_done = 0
   total = sum(c.config.steps * c.config.seeds * max(1, len(c.grid)) for c in sweep.cells)
   summaries = []
+  compile_s = 0.0  # the last cell's compile: the next one is assumed to take as long
   for i, cell in enumerate(sweep.cells):
-    if stop_at is not None and time.time() >= stop_at:
-      log(f"deadline reached: cells {i + 1}-{len(sweep.cells)} not started")
+    if stop_at is not None and time.time() + compile_s >= stop_at:
+      why = "deadline reached" if time.time() >= stop_at else (
+          f"deadline: a compile (~{compile_s:.0f}s, as the last cell's) would end past it")
+      log(f"{why}: cells {i + 1}-{len(sweep.cells)} not started")
       break
     log(f"[{i + 1}/{len(sweep.cells)}] {cell.name}: {cell.config.seeds} seeds x {max(1, len(cell.grid))} grid "
         f"points x {cell.config.steps:,} steps")
     result = train_run(cell.config, sweep.out / cell.task / cell.algo, progress=progress, log=log,
                        grid=list(cell.grid) or None, checkpoint_every_s=checkpoint_every_s, stop_at=stop_at)
     summaries.append(result["summary"])
+    if not result.get("skipped"):
+      compile_s = float(result.get("compile_s") or 0.0)
     steps = cell.config.steps * cell.config.seeds * max(1, len(cell.grid))
     total -= steps if result.get("skipped") else 0
     if not result.get("skipped"):

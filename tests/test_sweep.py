@@ -218,3 +218,39 @@ def test_stop_after_must_be_positive(tmp_path, capsys):
   f.write_text('tasks = ["point_mass"]\nalgos = ["sac"]\n')
   assert cli.main(["sweep", str(f), "--stop-after", "0", "--out", str(tmp_path / "o")]) == 2
   assert "--stop-after must be > 0 seconds, got 0.0" in capsys.readouterr().err
+
+
+def test_a_cell_whose_compile_would_end_past_the_deadline_is_not_started(tmp_path, monkeypatch):
+  # Three cells; each (stubbed) run takes 100 s of the clock and reports a 100 s compile. Deadline
+  # 150 s: the first cell starts (no compile seen yet), the second would compile past it.
+  import types
+
+  import mqes_jax.runner as runner
+  import mqes_jax.report as report_module
+  from mqes_jax import sweep as sweep_module
+
+  now = [0.0]
+
+  def clock():
+    return now[0]
+
+  started = []
+
+  def fake_train_run(config, out, **kwargs):
+    started.append(config.algo)
+    now[0] += 100.0
+    return {"summary": {"compile_s": 100.0}, "skipped": False, "compile_s": 100.0}
+
+  monkeypatch.setattr(sweep_module, "time", types.SimpleNamespace(time=clock, perf_counter=clock))
+  monkeypatch.setattr(runner, "train_run", fake_train_run)
+  monkeypatch.setattr(report_module, "report", lambda *a, **k: {})
+  spec = tmp_path / "s.toml"
+  spec.write_text(f'name = "s"\ntasks = ["point_mass"]\nalgos = ["sac", "dsac", "mqes_g"]\nout = "{tmp_path / "out"}"\n')
+  logs = []
+  sweep_module.run_sweep(load_sweep(spec), progress=False, log=logs.append, stop_at=150.0)
+  assert started == ["sac"]
+  assert any("a compile (~100s, as the last cell's) would end past it: cells 2-3 not started" in line for line in logs)
+  # with time for one more compile, the second cell starts and the third does not
+  now[0], started[:] = 0.0, []
+  sweep_module.run_sweep(load_sweep(spec), progress=False, log=logs.append, stop_at=260.0)
+  assert started == ["sac", "dsac"]
