@@ -178,12 +178,12 @@ def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s
     result = train_run(cell.config, sweep.out / cell.task / cell.algo, progress=progress, log=log,
                        grid=list(cell.grid) or None, checkpoint_every_s=checkpoint_every_s, stop_at=stop_at)
     summaries.append(result["summary"])
-    if not result.get("skipped"):
-      compile_s = float(result.get("compile_s") or 0.0)
     steps = cell.config.steps * cell.config.seeds * max(1, len(cell.grid))
-    total -= steps if result.get("skipped") else 0
-    if not result.get("skipped"):
+    if result.get("skipped"):
+      total -= steps
+    else:
       steps_done += steps
+      compile_s = float(result.get("compile_s") or 0.0)
     elapsed = time.perf_counter() - t0
     rate = steps_done / elapsed if steps_done else float("nan")
     left = total - steps_done
