@@ -39,9 +39,14 @@ nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 15 
 util_pid=$!
 [ "${MPS:-0}" = 1 ] && mps_start && echo "MPS on" | tee -a "$logs/card.txt"
 pack() {  # the small files as one archive, replaced atomically (a cut call returns the last whole one)
-  (cd "$work" && find . \( -name metrics.csv -o -name config.json -o -name summary.json -o -path './logs/*' \
-    -o -path './report/*' \) -type f -size -4M -print0 | tar czf "$OUT/table3.tgz.part" --null -T - \
+  # Results at any size (the ant pair's metrics.csv, 40 members x 500 epochs, is over 4 MB and was
+  # lost to a size cap on 2026-12-15; it compresses about 5x); only logs are capped.
+  (cd "$work" && find . -path ./.table3_work -prune -o \( \( -name metrics.csv -o -name config.json \
+    -o -name summary.json -o -path './report/*' \) -type f -print0 \) -o \( -path './logs/*' -type f \
+    -size -4M -print0 \) | tar czf "$OUT/table3.tgz.part" --null -T - \
     && mv -f "$OUT/table3.tgz.part" "$OUT/table3.tgz")
+  local size; size=$(stat -c %s "$OUT/table3.tgz" 2>/dev/null || echo 0)
+  [ "$size" -lt 15000000 ] || echo "WARNING: table3.tgz is $size bytes; the device returns files of 16 MiB at most" >&2
 }
 # The packer is the archive's only writer: at the end it is told to pack once more and stop.
 rm -f "$work/.runs_done"
