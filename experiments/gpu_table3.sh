@@ -55,6 +55,13 @@ rm -f "$work/.runs_done"
     pack; [ -e "$work/.runs_done" ] && break
   done ) &
 packer_pid=$!
+# A warm machine keeps checkpoints of unfinished cells only until it is given back: name them, so
+# a call for other tasks does not leave one behind unawares (on 2026-12-15 a sparse halfcheetah run
+# stopped at 87.5k of 125k steps was left so, and lost with the machine).
+for ck in "$work"/*/*/checkpoints; do
+  [ -d "$ck" ] || continue; run=${ck%/checkpoints}
+  [ -e "$run/summary.json" ] || echo "NOTE: unfinished, checkpointed: ${run#$work/} (rerun its task to resume it)" | tee -a "$logs/card.txt"
+done
 pids=()
 left=$(( deadline - ($(date +%s) - start) ))
 for a in $groups; do
