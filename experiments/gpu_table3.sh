@@ -40,8 +40,8 @@ util_pid=$!
 [ "${MPS:-0}" = 1 ] && mps_start && echo "MPS on" | tee -a "$logs/card.txt"
 pack() {  # the small files as one archive, replaced atomically (a cut call returns the last whole one)
   # Results at any size (the ant pair's metrics.csv, 40 members x 500 epochs, is over 4 MB and was
-  # lost to a size cap on 2026-12-15; it compresses about 5x); only logs are capped.
-  (cd "$work" && find . -path ./.table3_work -prune -o \( \( -name metrics.csv -o -name config.json \
+  # lost to a size cap on 2026-12-15; it compresses about 2.5x); only logs are capped.
+  (cd "$work" && find . \( \( -name metrics.csv -o -name config.json \
     -o -name summary.json -o -path './report/*' \) -type f -print0 \) -o \( -path './logs/*' -type f \
     -size -4M -print0 \) | tar czf "$OUT/table3.tgz.part" --null -T - \
     && mv -f "$OUT/table3.tgz.part" "$OUT/table3.tgz")
