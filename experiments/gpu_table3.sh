@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
 # Table 3 cells on one GPU (device tool): one sweep process per group of algorithms, all at once.
 #
-#   bash experiments/gpu_table3.sh TASKS ["GROUP GROUP ..."]   (TASKS comma separated; each GROUP is a
+#   bash experiments/gpu_table3.sh "TASKS TASKS ..." ["GROUP GROUP ..."]   (each TASKS comma separated,
+#        its tasks' programs run one after another; TASKS sets apart, e.g. "sparse_hopper
+#        walker2d,sparse_walker2d", run as processes at once, for use with MPS=1. Each GROUP is a
 #        comma-separated list of algorithms run as one program with --share-programs; default
 #        "sac,dsac,mqes_g,mqes_q": one program per task, 4 algorithms x 5 seeds as 20 members, so
 #        one batched physics call per step serves all of them. A task and its sparse variant, e.g.
-#        "ant,sparse_ant", are one program of 40 members: they step the same model. The tasks'
-#        programs run one after another: programs at once take turns on the card anyway)
+#        "ant,sparse_ant", are one program of 40 members: they step the same model. Without MPS,
+#        programs at once take turns on the card)
 #   env: SEEDS (5), DEADLINE_S (540: every run is stopped this many seconds after the start, so its
 #        finished epochs come back within the device's 600 s per call), XLA_FLAGS (passed through),
 #        SETTINGS ("--set overlap_evaluation=true": evaluation stepped alongside training, the same
@@ -30,7 +32,7 @@ set -u
 start=$(date +%s)
 source benchmarks/device_setup.sh || exit 1
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
-tasks=$1; groups=${2:-"sac,dsac,mqes_g,mqes_q"}; seeds=${SEEDS:-5}; deadline=${DEADLINE_S:-540}
+tasksets=$1; groups=${2:-"sac,dsac,mqes_g,mqes_q"}; seeds=${SEEDS:-5}; deadline=${DEADLINE_S:-540}
 settings=${SETTINGS:-"--set overlap_evaluation=true"}; checkpoint_s=${CHECKPOINT_S:-120}
 work=$PWD/.table3_work; logs=$work/logs; mkdir -p "$work" "$logs"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$logs/card.txt"
@@ -64,7 +66,7 @@ for ck in "$work"/*/*/checkpoints; do
 done
 pids=()
 left=$(( deadline - ($(date +%s) - start) ))
-for a in $groups; do
+for tasks in $tasksets; do for a in $groups; do
   (
     s=$(date +%s)
     # --stop-after: the sweep stops itself, checkpointed, after the last chunk that fits; timeout
@@ -76,7 +78,7 @@ for a in $groups; do
     echo "$tasks $a rc=$? wall_s=$(( $(date +%s) - s ))" | tee -a "$logs/walls.txt"
   ) &
   pids+=($!)
-done
+done; done
 wait "${pids[@]}"  # the sweeps only: a bare `wait` would also wait for the nvidia-smi logger
 kill $util_pid 2>/dev/null  # (already gone if nvidia-smi could not run)
 [ "${MPS:-0}" = 1 ] && mps_stop
