@@ -15,7 +15,8 @@
 #        numbers in about half the sequential steps; add e.g. "--set physics_iterations=1" here),
 #        CHECKPOINT_S (120; each run also stops itself, checkpointed, 15 s before the deadline after
 #        its last chunk that fits), MPS (1: start NVIDIA's multi-process service first, so the
-#        processes' small kernels can run at once instead of taking turns; not yet measured),
+#        processes' small kernels can run at once instead of taking turns; not yet measured; if the
+#        service does not start or a jax process cannot use the card under it, the call runs without it),
 #        PACK_S (60: the archive below is rewritten this often, so a call cut at the device's limit
 #        still returns what had finished), SWEEP_FILE (experiments/table3.toml)
 #
@@ -39,7 +40,15 @@ nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | 
 echo "XLA_FLAGS=${XLA_FLAGS:-}" >> "$logs/card.txt"
 nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 15 > "$logs/gpu_util-$(date +%H%M%S).csv" 2>&1 &
 util_pid=$!
-[ "${MPS:-0}" = 1 ] && mps_start && echo "MPS on" | tee -a "$logs/card.txt"
+if [ "${MPS:-0}" = 1 ]; then  # a service that starts but cannot serve would fail every sweep: check first
+  if mps_start > "$logs/mps_check.txt" 2>&1 && python3 -c \
+      "import jax; assert jax.devices()[0].platform == 'gpu'; jax.numpy.ones(3).block_until_ready()" >> "$logs/mps_check.txt" 2>&1; then
+    echo "MPS on" | tee -a "$logs/card.txt"
+  else
+    echo "MPS did not start or could not serve a process ($logs/mps_check.txt): running without it" | tee -a "$logs/card.txt"
+    mps_stop > /dev/null 2>&1; unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY; MPS=0
+  fi
+fi
 pack() {  # the small files as one archive, replaced atomically (a cut call returns the last whole one)
   # Results at any size (the ant pair's metrics.csv, 40 members x 500 epochs, is over 4 MB and was
   # lost to a size cap on 2026-12-15; it compresses about 2.5x); only logs are capped.
