@@ -9,8 +9,12 @@ export JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache_device  # git-ignored: kept by 
 python3 -c "import jax, brax, mujoco; print('jax', jax.__version__, jax.devices(), 'brax', brax.__version__, 'mujoco', mujoco.__version__)" 2>&1 | grep -v -i warp
 
 # NVIDIA's multi-process service, for scripts that run several processes on the card at once.
+# Fails (and leaves no service behind) unless a jax process can use the card under it: a service
+# that starts but cannot serve would fail every process started after it.
 mps_start() {
   export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps_pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps_log
-  mkdir -p /tmp/mps_pipe /tmp/mps_log && nvidia-cuda-mps-control -d
+  mkdir -p /tmp/mps_pipe /tmp/mps_log && nvidia-cuda-mps-control -d && python3 -c \
+    "import jax; assert jax.devices()[0].platform == 'gpu'; jax.numpy.ones(3).block_until_ready()" && return 0
+  mps_stop > /dev/null 2>&1; unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY; return 1
 }
 mps_stop() { echo quit | nvidia-cuda-mps-control; }

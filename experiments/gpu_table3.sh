@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Table 3 cells on one GPU (device tool): one sweep process per group of algorithms, all at once.
+# Table 3 cells on one GPU (device tool): one sweep process per task set and group of algorithms, all at once.
 #
 #   bash experiments/gpu_table3.sh "TASKS TASKS ..." ["GROUP GROUP ..."]   (each TASKS comma separated,
 #        its tasks' programs run one after another; TASKS sets apart, e.g. "sparse_hopper
@@ -40,13 +40,9 @@ nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | 
 echo "XLA_FLAGS=${XLA_FLAGS:-}" >> "$logs/card.txt"
 nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 15 > "$logs/gpu_util-$(date +%H%M%S).csv" 2>&1 &
 util_pid=$!
-if [ "${MPS:-0}" = 1 ]; then  # a service that starts but cannot serve would fail every sweep: check first
-  if mps_start > "$logs/mps_check.txt" 2>&1 && python3 -c \
-      "import jax; assert jax.devices()[0].platform == 'gpu'; jax.numpy.ones(3).block_until_ready()" >> "$logs/mps_check.txt" 2>&1; then
-    echo "MPS on" | tee -a "$logs/card.txt"
-  else
-    echo "MPS did not start or could not serve a process ($logs/mps_check.txt): running without it" | tee -a "$logs/card.txt"
-    mps_stop > /dev/null 2>&1; unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY; MPS=0
+if [ "${MPS:-0}" = 1 ]; then
+  if mps_start > "$logs/mps_start.txt" 2>&1; then echo "MPS on" | tee -a "$logs/card.txt"
+  else echo "MPS did not start or could not serve a process ($logs/mps_start.txt): running without it" | tee -a "$logs/card.txt"; MPS=0
   fi
 fi
 pack() {  # the small files as one archive, replaced atomically (a cut call returns the last whole one)
