@@ -5,11 +5,10 @@
 Our SAC (and DSAC, MQES) on ``ant`` (Brax's MJX Ant, 100-step episodes) levels off near 80 per
 episode within 250k steps (``results/README.md``), where the paper's gym Ant-v2 scores are
 276-508. This trains ``brax.training.agents.sac`` (Brax's implementation, none of our code but the
-environment's name) on the same environment, with the paper's settings where Brax has them: one
-environment, 100-step episodes, batch 256, learning rate 3e-4, discount 0.99, tau 0.005, 256x256
-networks, one gradient step per environment step, 10,000 warm-up steps (Brax fills its replay
-with the untrained policy's actions), deterministic evaluation. If it also levels off near 80, the
-plateau belongs to the environment and the budget, not to our trainer; if it runs, ours has a bug.
+environment's name) on the same environment, with the paper's settings where Brax has them (the
+benchmark's Brax anchor's, ``benchmarks.bench.brax_sac_settings``), 10,000 warm-up steps (Brax
+fills its replay with the untrained policy's actions) and an evaluation every 10,000 steps. If it
+also levels off near 80, the plateau belongs to the environment and the budget, not to our trainer; if it runs, ours has a bug.
 
 Writes one CSV row per evaluation: env steps, mean evaluation return over Brax's evaluation
 episodes, and seconds since start.
@@ -19,8 +18,9 @@ import sys
 import time
 
 from benchmarks import brax_compat
+from benchmarks.bench import BRAX_SAC_HIDDEN_SIZES, brax_sac_settings
 from mqes_jax.atomic_files import atomic_write_text
-from mqes_jax.envs.tasks import DEFAULT_EPISODE_LENGTH, brax_env, quiet_brax_import
+from mqes_jax.envs.tasks import brax_env, quiet_brax_import
 
 
 def main(argv: list[str]) -> int:
@@ -49,22 +49,10 @@ def main(argv: list[str]) -> int:
 
   sac_train.train(
       environment=env,
-      num_timesteps=steps,
-      episode_length=DEFAULT_EPISODE_LENGTH,
-      num_envs=1,
-      num_eval_envs=10,
-      learning_rate=3e-4,
-      discounting=0.99,
-      seed=seed,
-      batch_size=256,
-      num_evals=steps // 10_000 + 1,
-      tau=0.005,
-      min_replay_size=10_000,
-      max_replay_size=steps,
-      grad_updates_per_step=1,
-      deterministic_eval=True,
-      network_factory=functools.partial(sac_networks.make_sac_networks, hidden_layer_sizes=(256, 256)),
+      network_factory=functools.partial(sac_networks.make_sac_networks, hidden_layer_sizes=BRAX_SAC_HIDDEN_SIZES),
       progress_fn=progress,
+      **brax_sac_settings(steps, num_evals=steps // 10_000 + 1, min_replay_size=10_000, max_replay_size=steps,
+                          seed=seed),
   )
   return 0
 

@@ -1014,6 +1014,21 @@ def bench_train(opts: Options, save: Callable[[], None], results: dict) -> dict:
   return section
 
 
+BRAX_SAC_HIDDEN_SIZES = (256, 256)  # the paper's networks (Table 1), for Brax's make_sac_networks
+
+
+def brax_sac_settings(num_timesteps: int, num_evals: int, min_replay_size: int, max_replay_size: int,
+                      seed: int = 0) -> dict:
+  """``brax.training.agents.sac.train``'s keywords for the paper's protocol (Table 1): one environment,
+  100-step episodes, batch 256, learning rate 3e-4, discount 0.99, tau 0.005, one gradient step per
+  environment step, deterministic evaluation of 10 episodes (networks: ``BRAX_SAC_HIDDEN_SIZES``)."""
+  return dict(
+      num_timesteps=num_timesteps, episode_length=100, action_repeat=1, num_envs=1, num_eval_envs=10,
+      learning_rate=3e-4, discounting=0.99, seed=seed, batch_size=256, num_evals=num_evals,
+      normalize_observations=False, reward_scaling=1.0, tau=0.005, min_replay_size=min_replay_size,
+      max_replay_size=max_replay_size, grad_updates_per_step=1, deterministic_eval=True)
+
+
 def bench_brax(opts: Options, task) -> dict:
   """brax.training.agents.sac.train on the same environment and settings; evaluation excluded."""
   import jax
@@ -1041,11 +1056,8 @@ def bench_brax(opts: Options, task) -> dict:
   prefill = 100 * opts.warmup_epochs
   epochs = 1 + opts.brax_timed_epochs
   num_timesteps = prefill + epochs * opts.brax_steps_per_epoch
-  settings = dict(
-      num_timesteps=num_timesteps, episode_length=100, action_repeat=1, num_envs=1, num_eval_envs=10,
-      learning_rate=3e-4, discounting=0.99, seed=0, batch_size=256, num_evals=epochs + 1,
-      normalize_observations=False, reward_scaling=1.0, tau=0.005, min_replay_size=prefill,
-      max_replay_size=min(opts.capacity, num_timesteps), grad_updates_per_step=1, deterministic_eval=True)
+  settings = brax_sac_settings(num_timesteps, num_evals=epochs + 1, min_replay_size=prefill,
+                               max_replay_size=min(opts.capacity, num_timesteps))
   def run_once():
     calls = []
 
@@ -1059,7 +1071,8 @@ def bench_brax(opts: Options, task) -> dict:
     t0 = _now()
     meter = CpuMeter()
     sac_train.train(environment=KeepMetrics(task.env), progress_fn=progress,
-                    network_factory=functools.partial(sac_networks.make_sac_networks, hidden_layer_sizes=(256, 256)),
+                    network_factory=functools.partial(sac_networks.make_sac_networks,
+                                                      hidden_layer_sizes=BRAX_SAC_HIDDEN_SIZES),
                     **settings)
     wall = _now() - t0
     whole = meter.read()
@@ -1098,7 +1111,7 @@ def bench_brax(opts: Options, task) -> dict:
   first_epoch_s = opts.brax_steps_per_epoch / sps[0] if sps else None
   steady_epoch_s = opts.brax_steps_per_epoch / steady_sps if steady_sps else None
   return {
-      "settings": {**settings, "hidden_layer_sizes": [256, 256],
+      "settings": {**settings, "hidden_layer_sizes": list(BRAX_SAC_HIDDEN_SIZES),
                    "environment": f"{opts.task}: the Task's own Brax env object (backend mjx for Brax tasks), under "
                                   "a metrics-keeping wrapper (no-op for Brax envs)",
                    "steps_per_training_epoch": opts.brax_steps_per_epoch},
