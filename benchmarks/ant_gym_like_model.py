@@ -1,0 +1,126 @@
+"""Does Ant plateau near 80 because of Brax's Ant model? Our trainer on an Ant closer to gym's Ant-v2.
+
+  python -m benchmarks.ant_gym_like_model random [EPISODES STEPS]   (C MuJoCo, seconds)
+  python -m benchmarks.ant_gym_like_model train ARGS...            (``mqes-jax train`` ARGS; adds the tasks below)
+
+The paper's Ant-v2 (gym, mujoco-py) and Brax's MJX Ant (our ``ant``) share the body, the gears,
+the reward and the healthy range, but not the model's contacts and integrator: in Brax's model only
+four massless foot spheres touch the floor (every other geom has ``contype=0``, so a flipped
+torso sinks through the floor), where gym's lets every geom touch it, with a 0.01 contact margin,
+and gym integrates with RK4 where Brax's uses Euler. Here Brax's own ``ant.xml`` is edited to
+gym's settings (our edit, not gym's file) and registered as two tasks:
+
+- ``ant_gym_contacts``: every geom collides with the floor (no foot spheres), margin 0.01; Euler.
+- ``ant_gym_contacts_rk4``: the same, integrated with RK4.
+
+Everything else is our ``ant``: Brax's ``Ant`` environment (reward, observation, reset at z=0.55
+with its noise, 5 substeps of 0.01 s) and Brax's MJX solver settings for it (Newton, 1 iteration,
+4 line-search steps). ``random`` steps each model in C MuJoCo under uniform random actions and
+reports how untrained episodes end (compare ``benchmarks/ant_early_termination.py`` for MJX).
+"""
+from __future__ import annotations
+
+import os
+import sys
+import xml.etree.ElementTree as ET
+
+import numpy as np
+
+HEALTHY_Z = (0.2, 1.0)  # Brax's and gym's Ant: an episode ends when the torso leaves this range
+SUBSTEPS = 5
+
+
+def ant_xml(gym_contacts: bool, rk4: bool) -> str:
+  """Brax's ant.xml, with gym's contact geometry and/or integrator."""
+  import brax
+
+  root = ET.parse(os.path.join(os.path.dirname(brax.__file__), "envs", "assets", "ant.xml")).getroot()
+  if rk4:
+    root.find("option").set("integrator", "RK4")
+  if gym_contacts:
+    geom_default = root.find("default").find("geom")
+    geom_default.set("contype", "1")
+    geom_default.set("margin", "0.01")
+    for body in root.iter("body"):  # gym's legs end in their capsules
+      for geom in list(body.findall("geom")):
+        if geom.get("name", "").endswith("foot_geom"):
+          body.remove(geom)
+  return ET.tostring(root, encoding="unicode")
+
+
+def make_env(gym_contacts: bool = True, rk4: bool = False):
+  """Our ``ant`` (Brax's MJX Ant) stepping the edited model under Brax's MJX solver settings."""
+  import mujoco
+  from brax.io import mjcf
+
+  from mqes_jax.envs import tasks
+
+  env = tasks.brax_env("ant")
+  model = mujoco.MjModel.from_xml_string(ant_xml(gym_contacts, rk4))
+  env.unwrapped.sys = mjcf.load_model(model).tree_replace({  # as brax.envs.ant.Ant does for MJX
+      "opt.solver": mujoco.mjtSolver.mjSOL_NEWTON,
+      "opt.disableflags": mujoco.mjtDisableBit.mjDSBL_EULERDAMP,
+      "opt.iterations": 1,
+      "opt.ls_iterations": 4,
+  })
+  return env
+
+
+def register():
+  from mqes_jax.envs import tasks
+
+  tasks.register_task("ant_gym_contacts", lambda: make_env(True, False),
+                      "Ant with gym's contacts (every geom, margin 0.01), Euler (benchmarks/ant_gym_like_model.py)")
+  tasks.register_task("ant_gym_contacts_rk4", lambda: make_env(True, True),
+                      "Ant with gym's contacts and RK4 (benchmarks/ant_gym_like_model.py)")
+
+
+def random_episodes(gym_contacts: bool, rk4: bool, episodes: int, steps: int, seed: int = 0) -> dict:
+  """Uniform random actions in C MuJoCo (the model's own solver settings); how episodes end."""
+  import mujoco
+
+  model = mujoco.MjModel.from_xml_string(ant_xml(gym_contacts, rk4))
+  data = mujoco.MjData(model)
+  init_q = model.numeric("init_qpos").data  # Brax resets to this (z=0.55), plus noise as below
+  rng = np.random.default_rng(seed)
+  ends, above, below = [], 0, 0
+  for _ in range(episodes):
+    mujoco.mj_resetData(model, data)
+    data.qpos[:] = init_q + rng.uniform(-0.1, 0.1, model.nq)
+    data.qvel[:] = 0.1 * rng.standard_normal(model.nv)
+    end = steps
+    for t in range(steps):
+      data.ctrl[:] = rng.uniform(-1.0, 1.0, model.nu)
+      for _ in range(SUBSTEPS):
+        mujoco.mj_step(model, data)
+      z = data.qpos[2]
+      if not HEALTHY_Z[0] <= z <= HEALTHY_Z[1]:
+        end, above, below = t, above + (z > HEALTHY_Z[1]), below + (z < HEALTHY_Z[0])
+        break
+    ends.append(end)
+  return dict(ended=int(sum(e < steps for e in ends)), median_end=float(np.median(ends)), above=above, below=below)
+
+
+def main(argv: list[str]) -> int:
+  if argv[:1] == ["random"]:
+    episodes, steps = (int(argv[1]), int(argv[2])) if len(argv) > 2 else (64, 100)
+    print(f"uniform random actions, {episodes} episodes of up to {steps} steps, C MuJoCo")
+    print("| model | integrator | ended early | median step of the end | torso z > 1.0 | z < 0.2 |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for name, gym_contacts, rk4 in (("Brax's (our ant)", False, False), ("Brax's", False, True),
+                                    ("gym's contacts", True, False), ("gym's contacts", True, True)):
+      r = random_episodes(gym_contacts, rk4, episodes, steps)
+      print(f"| {name} | {'RK4' if rk4 else 'Euler'} | {r['ended']}/{episodes} | {r['median_end']:g} | "
+            f"{r['above']} | {r['below']} |")
+    return 0
+  if argv[:1] == ["train"]:
+    from mqes_jax import cli
+
+    register()
+    return cli.main(argv)
+  print(__doc__, file=sys.stderr)
+  return 2
+
+
+if __name__ == "__main__":
+  sys.exit(main(sys.argv[1:]))
