@@ -28,6 +28,7 @@ import numpy as np
 
 HEALTHY_Z = (0.2, 1.0)  # Brax's and gym's Ant: an episode ends when the torso leaves this range
 SUBSTEPS = 5
+MJX_SOLVER_FIELDS = ("solver", "disableflags", "iterations", "ls_iterations")
 
 
 def ant_xml(gym_contacts: bool, rk4: bool) -> str:
@@ -57,12 +58,9 @@ def make_env(gym_contacts: bool = True, rk4: bool = False):
 
   env = tasks.brax_env("ant")
   model = mujoco.MjModel.from_xml_string(ant_xml(gym_contacts, rk4))
-  env.unwrapped.sys = mjcf.load_model(model).tree_replace({  # as brax.envs.ant.Ant does for MJX
-      "opt.solver": mujoco.mjtSolver.mjSOL_NEWTON,
-      "opt.disableflags": mujoco.mjtDisableBit.mjDSBL_EULERDAMP,
-      "opt.iterations": 1,
-      "opt.ls_iterations": 4,
-  })
+  brax_opt = env.unwrapped.sys.opt  # the solver settings brax.envs.ant.Ant sets for MJX, taken over as they are
+  env.unwrapped.sys = mjcf.load_model(model).tree_replace(
+      {f"opt.{field}": getattr(brax_opt, field) for field in MJX_SOLVER_FIELDS})
   return env
 
 
