@@ -146,28 +146,45 @@ def rows_to_csv(rows: list[dict]) -> str:
 
 
 class Progress:
-  """A one-line progress bar with env steps/s (aggregate over seeds), on stderr."""
+  """A one-line progress bar on stderr: env steps/s (aggregate over seeds) and an ETA.
 
-  def __init__(self, total_steps: int, seeds: int, enabled: bool = True):
-    self.total, self.seeds, self.enabled = total_steps, seeds, enabled
+  Warm-up chunks (no gradient steps) run many times faster than learning ones, so the ETA prices
+  the steps left by the latest chunk of each kind, and gives none until a learning chunk has run.
+  A resumed run's rate counts only the steps run in this process.
+  """
+
+  def __init__(self, total_steps: int, seeds: int, warmup_steps: int = 0, first_steps: int = 0,
+               enabled: bool = True, clock=time.perf_counter):
+    self.total, self.seeds, self.warmup, self.first = total_steps, seeds, warmup_steps, first_steps
+    self.enabled, self.clock = enabled, clock
     self.t0 = None
+    self.s_per_step = {"warm-up": None, "learning": None}  # of the latest chunk of each kind
 
   def start(self):
-    self.t0 = time.perf_counter()
+    self.t0 = self.clock()
 
-  def update(self, steps_done: int, last_eval: float | None):
-    if not self.enabled:
-      return
-    elapsed = time.perf_counter() - self.t0
-    rate = steps_done * self.seeds / max(elapsed, 1e-9)
-    frac = steps_done / self.total
-    bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
-    left = (self.total - steps_done) * self.seeds / max(rate, 1e-9)
-    msg = (f"\r[{bar}] {steps_done}/{self.total} steps/seed  {rate:,.0f} env steps/s  "
-           f"eval {last_eval:.1f}  ETA {left:,.0f}s " if last_eval is not None and np.isfinite(last_eval)
-           else f"\r[{bar}] {steps_done}/{self.total} steps/seed  {rate:,.0f} env steps/s  ETA {left:,.0f}s ")
-    sys.stderr.write(msg)
-    sys.stderr.flush()
+  def line(self, steps_done: int, last_eval: float | None, chunk_steps: int, chunk_s: float) -> str:
+    """Records a chunk of ``chunk_steps`` steps per seed ending at ``steps_done`` that took ``chunk_s``."""
+    kind = "warm-up" if steps_done <= self.warmup else "learning"
+    self.s_per_step[kind] = chunk_s / max(chunk_steps, 1)
+    elapsed = self.clock() - self.t0
+    rate = (steps_done - self.first) * self.seeds / max(elapsed, 1e-9)
+    bar_len = int(30 * steps_done / self.total)
+    msg = f"\r[{'#' * bar_len}{'-' * (30 - bar_len)}] {steps_done}/{self.total} steps/seed  {rate:,.0f} env steps/s  "
+    if last_eval is not None and np.isfinite(last_eval):
+      msg += f"eval {last_eval:.1f}  "
+    warm_left = max(0, self.warmup - steps_done)
+    learn_left = self.total - max(steps_done, self.warmup)
+    if learn_left and self.s_per_step["learning"] is None:
+      warm = f" (warm-up left: ~{warm_left * self.s_per_step['warm-up']:,.0f}s)" if warm_left else ""
+      return msg + f"ETA after the first learning chunk{warm} "
+    left = warm_left * (self.s_per_step["warm-up"] or 0.0) + learn_left * (self.s_per_step["learning"] or 0.0)
+    return msg + f"ETA {left:,.0f}s "
+
+  def update(self, steps_done: int, last_eval: float | None, chunk_steps: int, chunk_s: float):
+    if self.enabled:
+      sys.stderr.write(self.line(steps_done, last_eval, chunk_steps, chunk_s))
+      sys.stderr.flush()
 
   def close(self):
     if self.enabled:
@@ -298,7 +315,8 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
   log(f"compiled in {compile_s:.1f}s; {config.num_epochs} epochs in chunks of {chunk_epochs} "
       f"on {mesh.devices.size} device(s)")
 
-  bar = Progress(config.steps, n, enabled=progress)
+  bar = Progress(config.steps, n, warmup_steps=config.warmup_epochs * config.steps_per_epoch,
+                 first_steps=first_epoch * config.steps_per_epoch, enabled=progress)
   bar.start()
   t_run, last_save = time.perf_counter(), time.perf_counter()
   steps_run, chunks_run, epoch = 0, 0, first_epoch
@@ -323,7 +341,8 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
     steps_run += chunk_epochs * config.steps_per_epoch
     epoch += chunk_epochs
     last_eval = metrics["eval_return"][-1]
-    bar.update(epoch * config.steps_per_epoch, float(np.nanmean(last_eval)) if np.isfinite(last_eval).any() else None)
+    bar.update(epoch * config.steps_per_epoch, float(np.nanmean(last_eval)) if np.isfinite(last_eval).any() else None,
+               chunk_epochs * config.steps_per_epoch, this_chunk_s)
     due = checkpoint_every_s is not None and time.perf_counter() - last_save >= checkpoint_every_s
     # Under a deadline, also keep the end of warm-up: the first learning chunk, far slower than the
     # warm-up ones, cannot be predicted from them and may be cut.
