@@ -1,7 +1,8 @@
 """Does Ant plateau near 80 because of Brax's Ant model? Our trainer on an Ant closer to gym's Ant-v2.
 
-  python -m benchmarks.ant_gym_like_model random [EPISODES STEPS]   (C MuJoCo, seconds)
+  python -m benchmarks.ant_gym_like_model random [EPISODES STEPS]   (C MuJoCo, a minute)
   python -m benchmarks.ant_gym_like_model train ARGS...            (``mqes-jax train`` ARGS; adds the tasks below)
+  python -m benchmarks.ant_gym_like_model compare PATH/TO/gym/envs/mujoco/assets/ant.xml   (gym's own file)
 
 The paper's Ant-v2 (gym, mujoco-py) and Brax's MJX Ant (our ``ant``) share the body, the gears,
 the reward and the healthy range, but not the model's contacts and integrator: in Brax's model only
@@ -16,7 +17,8 @@ gym's settings (our edit, not gym's file) and registered as two tasks:
 Everything else is our ``ant``: Brax's ``Ant`` environment (reward, observation, reset at z=0.55
 with its noise, 5 substeps of 0.01 s) and Brax's MJX solver settings for it (Newton, 1 iteration,
 4 line-search steps). ``random`` steps each model in C MuJoCo under uniform random actions and
-reports how untrained episodes end (compare ``benchmarks/ant_early_termination.py`` for MJX).
+reports how untrained episodes end (compare ``benchmarks/ant_early_termination.py`` for MJX), also
+with gym's solver iterations (MuJoCo's default, 100) and gym's initial pose.
 """
 from __future__ import annotations
 
@@ -73,13 +75,19 @@ def register():
                       "Ant with gym's contacts and RK4 (benchmarks/ant_gym_like_model.py)")
 
 
-def random_episodes(gym_contacts: bool, rk4: bool, episodes: int, steps: int, seed: int = 0) -> dict:
-  """Uniform random actions in C MuJoCo (the model's own solver settings); how episodes end."""
+def random_episodes(gym_contacts: bool, rk4: bool, episodes: int, steps: int, seed: int = 0,
+                    iterations: int | None = None, gym_init: bool = False) -> dict:
+  """Uniform random actions in C MuJoCo (the model's own solver settings, or ``iterations`` solver
+  iterations: gym's mujoco-py models leave MuJoCo's default, 100); how episodes end."""
   import mujoco
 
   model = mujoco.MjModel.from_xml_string(ant_xml(gym_contacts, rk4))
+  if iterations is not None:
+    model.opt.iterations = iterations
   data = mujoco.MjData(model)
-  init_q = model.numeric("init_qpos").data  # Brax resets to this (z=0.55), plus noise as below
+  # Brax resets to its init_qpos (z=0.55, ankles bent), gym to the model's qpos0 (z=0.75, every
+  # joint at 0); both add the noise below.
+  init_q = model.qpos0.copy() if gym_init else model.numeric("init_qpos").data
   rng = np.random.default_rng(seed)
   ends, above, below = [], 0, 0
   for _ in range(episodes):
@@ -99,17 +107,47 @@ def random_episodes(gym_contacts: bool, rk4: bool, episodes: int, steps: int, se
   return dict(ended=int(sum(e < steps for e in ends)), median_end=float(np.median(ends)), above=above, below=below)
 
 
+PHYSICAL_FIELDS = ("geom_contype", "geom_conaffinity", "geom_margin", "geom_size", "geom_friction", "geom_condim",
+                   "geom_solref", "geom_solimp", "body_mass", "body_inertia", "body_pos", "dof_armature",
+                   "dof_damping", "jnt_range", "actuator_gear", "actuator_ctrlrange", "qpos0")
+OPTION_FIELDS = ("timestep", "integrator", "solver", "iterations", "ls_iterations", "cone", "impratio")
+
+
+def compare(gym_xml_path: str) -> list[str]:
+  """Field-by-field differences between gym's own ant.xml (a path to it: gym is not a dependency)
+  and ``ant_gym_contacts_rk4``'s model (gym resets to qpos0, Brax to its init_qpos)."""
+  import mujoco
+
+  gym = mujoco.MjModel.from_xml_path(gym_xml_path)
+  ours = mujoco.MjModel.from_xml_string(ant_xml(True, True))
+  lines = []
+  for f in PHYSICAL_FIELDS:
+    a, b = getattr(gym, f), getattr(ours, f)
+    same = a.shape == b.shape and np.allclose(a, b)
+    lines.append(f"{f}: {'equal' if same else f'differs (gym {a.tolist()}, ours {b.tolist()})'}")
+  for f in OPTION_FIELDS:
+    a, b = getattr(gym.opt, f), getattr(ours.opt, f)
+    lines.append(f"opt.{f}: {'equal' if a == b else 'differs'} (gym {a}, ours {b})")
+  return lines
+
+
 def main(argv: list[str]) -> int:
+  if argv[:1] == ["compare"] and len(argv) == 2:
+    print("\n".join(compare(argv[1])))
+    return 0
   if argv[:1] == ["random"]:
     episodes, steps = (int(argv[1]), int(argv[2])) if len(argv) > 2 else (64, 100)
     print(f"uniform random actions, {episodes} episodes of up to {steps} steps, C MuJoCo")
-    print("| model | integrator | ended early | median step of the end | torso z > 1.0 | z < 0.2 |")
-    print("| --- | --- | --- | --- | --- | --- |")
+    print("| model | integrator | solver iterations | initial pose | ended early | median step of the end | torso z > 1.0 | z < 0.2 |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for name, gym_contacts, rk4 in (("Brax's (our ant)", False, False), ("Brax's", False, True),
                                     ("gym's contacts", True, False), ("gym's contacts", True, True)):
-      r = random_episodes(gym_contacts, rk4, episodes, steps)
-      print(f"| {name} | {'RK4' if rk4 else 'Euler'} | {r['ended']}/{episodes} | {r['median_end']:g} | "
-            f"{r['above']} | {r['below']} |")
+      for iterations in (None, 100):
+        for gym_init in (False, True):
+          r = random_episodes(gym_contacts, rk4, episodes, steps, iterations=iterations, gym_init=gym_init)
+          print(f"| {name} | {'RK4' if rk4 else 'Euler'} | {iterations or 'xml: 4'} | "
+                f"{'gym (z=0.75, joints 0)' if gym_init else 'Brax (z=0.55)'} | {r['ended']}/{episodes} | "
+                f"{r['median_end']:g} | {r['above']} | {r['below']} |")
     return 0
   if argv[:1] == ["train"]:
     from mqes_jax import cli
