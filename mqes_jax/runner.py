@@ -157,16 +157,17 @@ class Progress:
                enabled: bool = True, clock=time.perf_counter):
     self.total, self.seeds, self.warmup, self.first = total_steps, seeds, warmup_steps, first_steps
     self.enabled, self.clock = enabled, clock
-    self.t0 = None
+    self.t0, self.steps_seen = None, first_steps
     self.s_per_step = {"warm-up": None, "learning": None}  # of the latest chunk of each kind
 
   def start(self):
     self.t0 = self.clock()
 
-  def line(self, steps_done: int, last_eval: float | None, chunk_steps: int, chunk_s: float) -> str:
-    """Records a chunk of ``chunk_steps`` steps per seed ending at ``steps_done`` that took ``chunk_s``."""
+  def line(self, steps_done: int, last_eval: float | None, chunk_s: float) -> str:
+    """Records the chunk that ended at ``steps_done`` steps per seed and took ``chunk_s``."""
     kind = "warm-up" if steps_done <= self.warmup else "learning"
-    self.s_per_step[kind] = chunk_s / max(chunk_steps, 1)
+    self.s_per_step[kind] = chunk_s / max(steps_done - self.steps_seen, 1)
+    self.steps_seen = steps_done
     elapsed = self.clock() - self.t0
     rate = (steps_done - self.first) * self.seeds / max(elapsed, 1e-9)
     bar_len = int(30 * steps_done / self.total)
@@ -181,9 +182,9 @@ class Progress:
     left = warm_left * (self.s_per_step["warm-up"] or 0.0) + learn_left * (self.s_per_step["learning"] or 0.0)
     return msg + f"ETA {left:,.0f}s "
 
-  def update(self, steps_done: int, last_eval: float | None, chunk_steps: int, chunk_s: float):
+  def update(self, steps_done: int, last_eval: float | None, chunk_s: float):
     if self.enabled:
-      sys.stderr.write(self.line(steps_done, last_eval, chunk_steps, chunk_s))
+      sys.stderr.write(self.line(steps_done, last_eval, chunk_s))
       sys.stderr.flush()
 
   def close(self):
@@ -342,7 +343,7 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
     epoch += chunk_epochs
     last_eval = metrics["eval_return"][-1]
     bar.update(epoch * config.steps_per_epoch, float(np.nanmean(last_eval)) if np.isfinite(last_eval).any() else None,
-               chunk_epochs * config.steps_per_epoch, this_chunk_s)
+               this_chunk_s)
     due = checkpoint_every_s is not None and time.perf_counter() - last_save >= checkpoint_every_s
     # Under a deadline, also keep the end of warm-up: the first learning chunk, far slower than the
     # warm-up ones, cannot be predicted from them and may be cut.

@@ -210,20 +210,20 @@ def test_progress_eta_prices_learning_steps_by_the_latest_learning_chunk():
   bar = Progress(total_steps=1000, seeds=2, warmup_steps=200, enabled=False, clock=lambda: now[0])
   bar.start()
   now[0] = 10.0  # warm-up: 100 steps in 10 s
-  line = bar.line(100, None, chunk_steps=100, chunk_s=10.0)
+  line = bar.line(100, None, chunk_s=10.0)
   assert "ETA after the first learning chunk (warm-up left: ~10s)" in line and "20 env steps/s" in line
   now[0] = 20.0
-  bar.line(200, None, chunk_steps=100, chunk_s=10.0)
+  bar.line(200, None, chunk_s=10.0)
   now[0] = 70.0  # learning: 100 steps in 50 s, so 700 steps left take 350 s
-  line = bar.line(300, 1.5, chunk_steps=100, chunk_s=50.0)
+  line = bar.line(300, 1.5, chunk_s=50.0)
   assert "eval 1.5" in line and "ETA 350s" in line
   now[0] = 100.0  # a faster learning chunk re-prices what is left: 600 steps x 0.3 s
-  assert "ETA 180s" in bar.line(400, 1.5, chunk_steps=100, chunk_s=30.0)
-  assert "ETA 0s" in bar.line(1000, 2.0, chunk_steps=600, chunk_s=30.0)
+  assert "ETA 180s" in bar.line(400, 1.5, chunk_s=30.0)
+  assert "ETA 0s" in bar.line(1000, 2.0, chunk_s=30.0)
 
   resumed = Progress(total_steps=1000, seeds=2, warmup_steps=200, first_steps=500, enabled=False,
                      clock=lambda: now[0])
   resumed.start()
   now[0] += 50.0  # 100 steps x 2 seeds in 50 s here, whatever ran before the resume
-  line = resumed.line(600, None, chunk_steps=100, chunk_s=50.0)
+  line = resumed.line(600, None, chunk_s=50.0)
   assert "4 env steps/s" in line and "ETA 200s" in line
