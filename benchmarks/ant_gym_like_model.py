@@ -3,6 +3,8 @@
   python -m benchmarks.ant_gym_like_model random [EPISODES STEPS]   (C MuJoCo, a minute)
   python -m benchmarks.ant_gym_like_model train ARGS...            (``mqes-jax train`` ARGS; adds the tasks below)
   python -m benchmarks.ant_gym_like_model compare PATH/TO/gym/envs/mujoco/assets/ant.xml   (gym's own file)
+  python -m benchmarks.ant_gym_like_model random-file PATH/TO/ant.xml [EPISODES STEPS]   (that file as it
+      is, reset as gym resets, under whatever MuJoCo is installed; needs only mujoco and numpy)
 
 The paper's Ant-v2 (gym, mujoco-py) and Brax's MJX Ant (our ``ant``) share the body, the gears,
 the reward and the healthy range, but not the model's contacts and integrator: in Brax's model only
@@ -84,10 +86,36 @@ def random_episodes(gym_contacts: bool, rk4: bool, episodes: int, steps: int, se
   model = mujoco.MjModel.from_xml_string(ant_xml(gym_contacts, rk4))
   if iterations is not None:
     model.opt.iterations = iterations
-  data = mujoco.MjData(model)
   # Brax resets to its init_qpos (z=0.55, ankles bent), gym to the model's qpos0 (z=0.75, every
-  # joint at 0); both add the noise below.
+  # joint at 0); both add the same noise.
   init_q = model.qpos0.copy() if gym_init else model.numeric("init_qpos").data
+  return _random_episodes(model, init_q, episodes, steps, seed)
+
+
+def load_model_file(path: str):
+  """A model file as this MuJoCo reads it. gym's ant.xml sets ``<compiler coordinate="local">``,
+  the only frame MuJoCo ever supported for it; releases from 2.3.3 reject the attribute, so it is dropped."""
+  import mujoco
+
+  root = ET.parse(path).getroot()
+  compiler = root.find("compiler")
+  if compiler is not None and compiler.get("coordinate") == "local":
+    del compiler.attrib["coordinate"]
+  return mujoco.MjModel.from_xml_string(ET.tostring(root, encoding="unicode"))
+
+
+def random_episodes_of_file(path: str, episodes: int, steps: int, seed: int = 0) -> dict:
+  """``random_episodes`` on a model file as it is (its own solver and integrator), reset as gym
+  resets: the file's qpos0 plus the noise. Needs only mujoco and numpy, so it runs under any
+  MuJoCo release that pip offers for this Python."""
+  model = load_model_file(path)
+  return _random_episodes(model, model.qpos0.copy(), episodes, steps, seed)
+
+
+def _random_episodes(model, init_q: np.ndarray, episodes: int, steps: int, seed: int) -> dict:
+  import mujoco
+
+  data = mujoco.MjData(model)
   rng = np.random.default_rng(seed)
   ends, above, below = [], 0, 0
   for _ in range(episodes):
@@ -134,6 +162,15 @@ def compare(gym_xml_path: str) -> list[str]:
 def main(argv: list[str]) -> int:
   if argv[:1] == ["compare"] and len(argv) == 2:
     print("\n".join(compare(argv[1])))
+    return 0
+  if argv[:1] == ["random-file"] and len(argv) in (2, 4):
+    import mujoco
+
+    episodes, steps = (int(argv[2]), int(argv[3])) if len(argv) == 4 else (64, 100)
+    r = random_episodes_of_file(argv[1], episodes, steps)
+    print(f"| {os.path.basename(argv[1])} | MuJoCo {mujoco.__version__} | {episodes} episodes of up to {steps} "
+          f"steps | ended early {r['ended']}/{episodes} | median step of the end {r['median_end']:g} | "
+          f"torso z > 1.0: {r['above']} | z < 0.2: {r['below']} |")
     return 0
   if argv[:1] == ["random"]:
     episodes, steps = (int(argv[1]), int(argv[2])) if len(argv) > 2 else (64, 100)
