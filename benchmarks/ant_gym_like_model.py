@@ -92,23 +92,13 @@ def random_episodes(gym_contacts: bool, rk4: bool, episodes: int, steps: int, se
   return _random_episodes(model, init_q, episodes, steps, seed)
 
 
-def load_model_file(path: str):
-  """A model file as this MuJoCo reads it. gym's ant.xml sets ``<compiler coordinate="local">``,
-  the only frame MuJoCo ever supported for it; releases from 2.3.3 reject the attribute, so it is dropped."""
-  import mujoco
-
-  root = ET.parse(path).getroot()
-  compiler = root.find("compiler")
-  if compiler is not None and compiler.get("coordinate") == "local":
-    del compiler.attrib["coordinate"]
-  return mujoco.MjModel.from_xml_string(ET.tostring(root, encoding="unicode"))
-
-
 def random_episodes_of_file(path: str, episodes: int, steps: int, seed: int = 0) -> dict:
   """``random_episodes`` on a model file as it is (its own solver and integrator), reset as gym
   resets: the file's qpos0 plus the noise. Needs only mujoco and numpy, so it runs under any
   MuJoCo release that pip offers for this Python."""
-  model = load_model_file(path)
+  import mujoco
+
+  model = mujoco.MjModel.from_xml_path(path)
   return _random_episodes(model, model.qpos0.copy(), episodes, steps, seed)
 
 
