@@ -7,6 +7,7 @@ uniform random actions in [-1, 1], 64 episodes of up to 100 steps (the paper's t
 reports when each first ends and whether the torso was above the healthy range (z > 1.0) or below
 it (z < 0.2) then.
 """
+import inspect
 import sys
 
 import jax
@@ -20,8 +21,9 @@ if len(sys.argv) > 1:
   tasks.set_solver(env, int(sys.argv[1]), int(sys.argv[2]))
 opt = env.unwrapped.sys.opt
 print(f"solver: {int(opt.iterations)} iterations, {int(opt.ls_iterations)} line-search steps; "
-      f"timestep {float(opt.timestep):g} s x {env.unwrapped._n_frames} substeps")
-low, high = env.unwrapped._healthy_z_range
+      f"timestep {float(opt.timestep):g} s x {round(float(env.unwrapped.dt) / float(opt.timestep))} substeps")
+# Our ant builds Brax's Ant with its default healthy range; read it from the public constructor.
+low, high = inspect.signature(type(env.unwrapped)).parameters["healthy_z_range"].default
 
 
 def rollout(key):
