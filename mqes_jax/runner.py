@@ -109,14 +109,22 @@ def member_inputs(config: TrainConfig, members: Sequence[dict]):
   return keys, learning, exploration, index, task_index
 
 
-def make_chunk_fn(trainer: Trainer, chunk_epochs: int):
-  """``chunk(states, first_epoch) -> (states, metrics[chunk_epochs, seeds])``, jitted, states donated."""
+def make_chunk_fn(trainer: Trainer, chunk_epochs: int, mesh: jax.sharding.Mesh | None = None):
+  """``chunk(states, first_epoch) -> (states, metrics[chunk_epochs, seeds])``, jitted, states donated.
+
+  With ``mesh``, the outputs keep the seed axis sharded over it, zero-size leaves included (MJX
+  states have some, e.g. a model without actuator activations): left to XLA, those come back
+  replicated and the next chunk, compiled for seed-sharded inputs, refuses them.
+  """
 
   def chunk(states, first_epoch):
     epochs = first_epoch + jnp.arange(chunk_epochs, dtype=jnp.int32)
     return trainer.run_epochs(states, epochs, batched=True)  # metrics [epochs, seeds]
 
-  return jax.jit(chunk, donate_argnums=0)
+  if mesh is None:
+    return jax.jit(chunk, donate_argnums=0)
+  metrics_sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(None, "seeds"))
+  return jax.jit(chunk, donate_argnums=0, out_shardings=(seed_sharding(mesh), metrics_sharding))
 
 
 def metrics_rows(metrics: dict[str, np.ndarray], members: Sequence[dict], first_epoch: int) -> list[dict]:
@@ -310,7 +318,7 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
       atomic_write_text(out / "config.json", json.dumps(record, indent=2) + "\n")
 
   chunk_epochs = config.chunk_epochs
-  chunk = make_chunk_fn(trainer, chunk_epochs)
+  chunk = make_chunk_fn(trainer, chunk_epochs, mesh)
   compiled = chunk.lower(states, jnp.int32(0)).compile()
   compile_s = time.perf_counter() - t_start
   log(f"compiled in {compile_s:.1f}s; {config.num_epochs} epochs in chunks of {chunk_epochs} "

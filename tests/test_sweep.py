@@ -56,6 +56,30 @@ def test_sharded_over_four_devices_equals_one_device(uninterrupted, tmp_path):
   assert json.loads((uninterrupted / "summary.json").read_text())["devices"] == 4
 
 
+def test_sharded_chunks_feed_back_with_zero_size_leaves():
+  # MJX states hold zero-size leaves (hopper's act, history, eq_active...); left to XLA a chunk returns
+  # them replicated, and the next call of the chunk, compiled for seed-sharded inputs, refuses them.
+  import jax.numpy as jnp
+
+  from mqes_jax.runner import make_chunk_fn, seed_mesh, seed_sharding
+
+  class ZeroSizeLeafTrainer:
+    def run_epochs(self, states, epochs, batched):
+      metrics = {"x": jnp.broadcast_to(states["x"][:, 0], (epochs.shape[0], states["x"].shape[0]))}
+      return {"x": states["x"] + 1.0, "empty": states["empty"] * 2.0}, metrics
+
+  mesh = seed_mesh(4, None, print)
+  assert mesh.devices.size == 4
+  states = jax.device_put({"x": jnp.zeros((4, 3)), "empty": jnp.zeros((4, 0))}, seed_sharding(mesh))
+  chunk = make_chunk_fn(ZeroSizeLeafTrainer(), 2, mesh)
+  compiled = chunk.lower(states, jnp.int32(0)).compile()
+  for first in (0, 2, 4):
+    states, metrics = compiled(states, jnp.int32(first))
+  np.testing.assert_array_equal(states["x"], 3.0)
+  np.testing.assert_array_equal(metrics["x"], 2.0 * np.ones((2, 4)))
+  assert all(leaf.sharding.spec == jax.sharding.PartitionSpec("seeds") for leaf in jax.tree.leaves(states))
+
+
 def test_grid_of_traced_settings_runs_as_members(tmp_path):
   cfg = dataclasses.replace(CFG, algo="mqes_g", seeds=2, steps=300, num_quantiles=5)
   grid = [{"exploration_ratio": 0.0}, {"exploration_ratio": 0.8}]
