@@ -226,6 +226,17 @@ def to_host(tree):
   return jax.device_get(tree)
 
 
+def agreed(flag: bool) -> bool:
+  """Process 0's ``flag`` on every process (jax.distributed). Decisions taken from a host's own
+  clock (stop before a deadline, checkpoint now) must be the same on all hosts: a process that
+  skipped a chunk or a checkpoint the others entered would leave their collectives waiting."""
+  if jax.process_count() == 1:
+    return bool(flag)
+  from jax.experimental import multihost_utils
+
+  return bool(multihost_utils.broadcast_one_to_all(np.int32(bool(flag))))
+
+
 def _run_record(config: TrainConfig, grid) -> dict:
   return json.loads(json.dumps(config.to_dict() | ({"grid": list(grid)} if grid else {})))
 
@@ -331,7 +342,7 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
   steps_run, chunks_run, epoch = 0, 0, first_epoch
   chunk_s = 0.0  # the longest chunk so far: the next one is assumed to take as long
   while epoch < config.num_epochs and (max_chunks is None or chunks_run < max_chunks):
-    if stop_at is not None and time.time() + chunk_s > stop_at:
+    if stop_at is not None and agreed(time.time() + chunk_s > stop_at):
       log(f"stopping at epoch {epoch}: the next chunk (~{chunk_s:.0f}s) would end past the deadline")
       break
     t_chunk = time.perf_counter()
@@ -355,7 +366,7 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
     due = checkpoint_every_s is not None and time.perf_counter() - last_save >= checkpoint_every_s
     # Under a deadline, also keep the end of warm-up: the first learning chunk, far slower than the
     # warm-up ones, cannot be predicted from them and may be cut.
-    due = due or (stop_at is not None and epoch - chunk_epochs < config.warmup_epochs <= epoch)
+    due = agreed(due or (stop_at is not None and epoch - chunk_epochs < config.warmup_epochs <= epoch))
     if epoch >= config.num_epochs or due:
       checkpoint.save(out, epoch, states)
       last_save = time.perf_counter()

@@ -158,8 +158,10 @@ def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s
   wall-clock deadline (``time.time()``); cells stop checkpointed before it, later cells wait. A cell
   is not started once its compile, assumed as long as the last compile, would end past it (a
   compile cut at the deadline is lost device time)."""
+  import jax
+
   from mqes_jax.report import report
-  from mqes_jax.runner import train_run
+  from mqes_jax.runner import agreed, train_run
 
   sweep.out.mkdir(parents=True, exist_ok=True)
   t0 = time.perf_counter()
@@ -168,7 +170,7 @@ def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s
   summaries = []
   compile_s = 0.0  # the last cell's compile: the next one is assumed to take as long
   for i, cell in enumerate(sweep.cells):
-    if stop_at is not None and time.time() + compile_s >= stop_at:
+    if stop_at is not None and agreed(time.time() + compile_s >= stop_at):
       why = "deadline reached" if time.time() >= stop_at else (
           f"deadline: a compile (~{compile_s:.0f}s, as the last cell's) would end past it")
       log(f"{why}: cells {i + 1}-{len(sweep.cells)} not started")
@@ -189,8 +191,10 @@ def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s
     left = total - steps_done
     log(f"cells done {i + 1}/{len(sweep.cells)}; {rate:,.0f} env steps/s over this sweep; "
         f"about {left / rate:,.0f}s left" if steps_done else f"cells done {i + 1}/{len(sweep.cells)}")
-  written = report(sweep.out, sweep.out / "report")
-  log(f"report: {sweep.out / 'report'}")
+  written = None
+  if jax.process_index() == 0:  # the one writer, as of each run's files
+    written = report(sweep.out, sweep.out / "report")
+    log(f"report: {sweep.out / 'report'}")
   return {"out": str(sweep.out), "cells": len(sweep.cells), "summaries": summaries, "report": written}
 
 

@@ -56,6 +56,40 @@ def test_sharded_over_four_devices_equals_one_device(uninterrupted, tmp_path):
   assert json.loads((uninterrupted / "summary.json").read_text())["devices"] == 4
 
 
+def test_two_processes_with_disagreeing_clocks_train_as_one_program(uninterrupted, tmp_path):
+  # The multi-host path (jax.distributed) as two processes of 2 simulated devices each. A process
+  # that stopped or checkpointed on its own clock while the other ran a chunk would leave both
+  # waiting in mismatched collectives; process 0 decides for both, and the result is the
+  # one-process run on 4 devices, bit for bit.
+  import json
+  import socket
+
+  with socket.socket() as s:
+    s.bind(("127.0.0.1", 0))
+    port = str(s.getsockname()[1])
+  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+  if jax.config.jax_compilation_cache_dir:
+    env["JAX_COMPILATION_CACHE_DIR"] = jax.config.jax_compilation_cache_dir
+  worker = os.path.join(os.path.dirname(__file__), "two_process_worker.py")
+  cmd = lambda pid: [sys.executable, worker, str(pid), port, json.dumps(CFG.to_dict()), str(tmp_path)]
+  procs = [subprocess.Popen(cmd(pid), env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+           for pid in (0, 1)]
+  try:
+    outs = [p.communicate(timeout=300)[0] for p in procs]
+  except subprocess.TimeoutExpired as e:
+    pytest.fail(f"the two processes hung (mismatched collectives?): {(e.output or b'')[-3000:]!r}")
+  finally:
+    for p in procs:
+      p.kill()
+  for pid, (p, out) in enumerate(zip(procs, outs)):
+    assert p.returncode == 0 and f"process {pid} done" in out, out[-3000:]
+  assert (tmp_path / "metrics.csv").read_text() == (uninterrupted / "metrics.csv").read_text()
+  from mqes_jax import checkpoint
+
+  assert checkpoint.latest_epoch(tmp_path) == CFG.num_epochs
+  assert json.loads((tmp_path / "summary.json").read_text())["devices"] == 4
+
+
 def test_sharded_chunks_feed_back_with_zero_size_leaves():
   # MJX states hold zero-size leaves (hopper's act, history, eq_active...); left to XLA a chunk returns
   # them replicated, and the next call of the chunk, compiled for seed-sharded inputs, refuses them.

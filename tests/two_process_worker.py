@@ -1,0 +1,29 @@
+"""One of two processes of a jax.distributed run on this CPU (gloo collectives), for test_sweep.py.
+
+    python two_process_worker.py PROCESS_ID PORT CONFIG_JSON OUT_DIR
+
+Each process has 2 simulated devices (4 in all). Their clocks are made to disagree: process 1's
+deadline has passed before the first chunk and it would checkpoint after every chunk, process 0
+has no deadline and checkpoints only at the end. Process 0 decides for both.
+"""
+import json
+import sys
+import time
+
+import jax
+
+pid, port, config_json, out = int(sys.argv[1]), sys.argv[2], sys.argv[3], sys.argv[4]
+jax.config.update("jax_cpu_collectives_implementation", "gloo")
+jax.distributed.initialize(coordinator_address=f"127.0.0.1:{port}", num_processes=2, process_id=pid,
+                           initialization_timeout=120)
+assert (jax.process_count(), jax.device_count()) == (2, 4), (jax.process_count(), jax.device_count())
+
+from mqes_jax.config import TrainConfig  # noqa: E402
+from mqes_jax.runner import agreed, train_run  # noqa: E402
+
+assert agreed(pid == 0) and not agreed(pid == 1)  # process 0's answer, everywhere
+config = TrainConfig.from_dict(json.loads(config_json))
+result = train_run(config, out, progress=False, stop_at=time.time() + 1e6 if pid == 0 else 0.0,
+                   checkpoint_every_s=None if pid == 0 else 0)
+assert result["summary"] is not None, f"process {pid} stopped early"
+print(f"process {pid} done", flush=True)
