@@ -60,7 +60,8 @@ def test_two_processes_with_disagreeing_clocks_train_as_one_program(uninterrupte
   # The multi-host path (jax.distributed) as two processes of 2 simulated devices each. A process
   # that stopped or checkpointed on its own clock while the other ran a chunk would leave both
   # waiting in mismatched collectives; process 0 decides for both, and the result is the
-  # one-process run on 4 devices, bit for bit.
+  # one-process run on 4 devices, bit for bit. Each process also builds an MJX task: its model must
+  # be on the process's own devices (the worker asserts it).
   import json
   import socket
 
@@ -72,17 +73,21 @@ def test_two_processes_with_disagreeing_clocks_train_as_one_program(uninterrupte
     env["JAX_COMPILATION_CACHE_DIR"] = jax.config.jax_compilation_cache_dir
   worker = os.path.join(os.path.dirname(__file__), "two_process_worker.py")
   cmd = lambda pid: [sys.executable, worker, str(pid), port, json.dumps(CFG.to_dict()), str(tmp_path)]
-  procs = [subprocess.Popen(cmd(pid), env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-           for pid in (0, 1)]
-  try:
-    outs = [p.communicate(timeout=300)[0] for p in procs]
-  except subprocess.TimeoutExpired as e:
-    pytest.fail(f"the two processes hung (mismatched collectives?): {(e.output or b'')[-3000:]!r}")
-  finally:
-    for p in procs:
-      p.kill()
-  for pid, (p, out) in enumerate(zip(procs, outs)):
-    assert p.returncode == 0 and f"process {pid} done" in out, out[-3000:]
+  logs = [tmp_path / f"process{pid}.log" for pid in (0, 1)]
+  procs = [subprocess.Popen(cmd(pid), env=env, stdout=open(log, "w"), stderr=subprocess.STDOUT)
+           for pid, log in zip((0, 1), logs)]
+  deadline = time.time() + 300
+  # One process failing leaves the other waiting in a collective: stop at the first failure.
+  while time.time() < deadline and any(p.poll() is None for p in procs) and not any(p.poll() for p in procs):
+    time.sleep(0.5)
+  for p in procs:
+    p.kill()
+    p.wait()
+  outs = [log.read_text() for log in logs]
+  codes = [p.returncode for p in procs]
+  assert all(c == 0 and f"process {pid} done" in out for pid, (c, out) in enumerate(zip(codes, outs))), "\n".join(
+      f"process {pid}: exit {c}{' (killed: waiting, e.g. in a collective the other never entered)' if c == -9 else ''}"
+      f"\n{out[-2000:]}" for pid, (c, out) in enumerate(zip(codes, outs)))
   assert (tmp_path / "metrics.csv").read_text() == (uninterrupted / "metrics.csv").read_text()
   from mqes_jax import checkpoint
 

@@ -4,7 +4,8 @@
 
 Each process has 2 simulated devices (4 in all). Their clocks are made to disagree: process 1's
 deadline has passed before the first chunk and it would checkpoint after every chunk, process 0
-has no deadline and checkpoints only at the end. Process 0 decides for both.
+has no deadline and checkpoints only at the end. Process 0 decides for both. Each also builds an
+MJX task, whose model must be on its own devices.
 """
 import json
 import sys
@@ -22,6 +23,13 @@ from mqes_jax.config import TrainConfig  # noqa: E402
 from mqes_jax.runner import agreed, train_run  # noqa: E402
 
 assert agreed(pid == 0) and not agreed(pid == 1)  # process 0's answer, everywhere
+
+# An MJX task's model must live on this process's devices (MJX's default is process 0's device).
+from mqes_jax.envs.tasks import make_task  # noqa: E402
+
+model = make_task("inverted_pendulum").env.unwrapped.sys
+unreadable = [x.shape for x in jax.tree.leaves(model) if isinstance(x, jax.Array) and not x.is_fully_addressable]
+assert not unreadable, f"process {pid}: {len(unreadable)} model arrays on another process's device"
 config = TrainConfig.from_dict(json.loads(config_json))
 result = train_run(config, out, progress=False, stop_at=time.time() + 1e6 if pid == 0 else 0.0,
                    checkpoint_every_s=None if pid == 0 else 0)

@@ -90,6 +90,32 @@ def set_solver(env, iterations: int | None = None, ls_iterations: int | None = N
   return env
 
 
+def place_mjx_on_local_device() -> None:
+  """Under jax.distributed, makes MJX default to this process's first device.
+
+  MJX puts a model (and data) on ``jax.devices()[0]`` unless given a device, and Brax gives none;
+  with several processes that is process 0's device, so every other process's Brax model would
+  hold arrays it cannot read (the first compile then fails: "Closing over jax.Array that spans
+  non-addressable devices"). MJX has no setting for this default, so its public constructors are
+  wrapped, once; a single process is left untouched."""
+  if jax.process_count() == 1:
+    return
+  from mujoco import mjx
+
+  for name, device_arg in (("put_model", 1), ("make_data", 1), ("put_data", 2)):  # device's position
+    make = getattr(mjx, name)
+    if getattr(make, "on_local_device", False):
+      continue
+
+    def on_local_device(*args, _make=make, _at=device_arg, **kwargs):
+      if len(args) <= _at and kwargs.get("device") is None:
+        kwargs["device"] = jax.local_devices()[0]
+      return _make(*args, **kwargs)
+
+    on_local_device.on_local_device = True
+    setattr(mjx, name, on_local_device)
+
+
 @contextlib.contextmanager
 def quiet_brax_import():
   """Brax's first import prints (to stdout) and warns about optional backends we do not use;
@@ -130,6 +156,7 @@ def make_task(name: str, episode_length: int = DEFAULT_EPISODE_LENGTH, physics_i
   check_task_name(name)
   if (physics_iterations, physics_ls_iterations) != (None, None):
     check_physics_task(name)
+  place_mjx_on_local_device()
   with quiet_brax_import():
     env = set_solver(_TASKS[name].build(), physics_iterations, physics_ls_iterations)
   reset, step, step_to, advance = make_episode_fns(env, episode_length)
