@@ -204,6 +204,12 @@ def seed_mesh(num_seeds: int, devices=None, log=print):
   """A 1-D ``Mesh`` over the seed axis, on as many devices as divide the number of seeds."""
   devices = list(jax.devices() if devices is None else devices)
   n = len(devices)
+  if jax.process_count() > 1 and num_seeds % n:
+    # A mesh over some of the devices could leave a process with no seeds of its own, and the
+    # processes' collectives (metrics, checkpoints) would not match.
+    raise ValueError(f"{num_seeds} members (seeds x grid) do not divide over the {n} devices of "
+                     f"{jax.process_count()} processes; with several processes choose a number of "
+                     f"seeds that makes the members a multiple of {n}")
   while num_seeds % n:
     n -= 1
   if n < len(devices):

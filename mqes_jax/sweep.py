@@ -152,6 +152,18 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
   return Sweep(name=name, out=Path(spec.get("out", f"runs/{name}")), cells=tuple(cells))
 
 
+def check_devices(sweep: Sweep) -> None:
+  """With several processes (jax.distributed), every cell's members must divide over all devices:
+  checked for every cell before the first compiles (ValueError)."""
+  import jax
+
+  from mqes_jax.runner import grid_members, seed_mesh
+
+  if jax.process_count() > 1:
+    for cell in sweep.cells:
+      seed_mesh(len(grid_members(cell.config, list(cell.grid) or None)), log=lambda _: None)
+
+
 def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s: float | None = 300.0,
               stop_at: float | None = None) -> dict:
   """Runs the cells in order (finished ones are skipped, interrupted ones resume). ``stop_at``: a
@@ -163,6 +175,7 @@ def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s
   from mqes_jax.report import report
   from mqes_jax.runner import agreed, train_run
 
+  check_devices(sweep)
   sweep.out.mkdir(parents=True, exist_ok=True)
   t0 = time.perf_counter()
   steps_done = 0
@@ -240,6 +253,7 @@ def run(ns) -> int:
   try:
     overrides |= parse_settings(ns.settings)
     sweep = load_sweep(ns.file, overrides)
+    check_devices(sweep)
   except ValueError as e:
     print(f"mqes-jax sweep: error: {e}", file=sys.stderr)
     return 2

@@ -95,6 +95,17 @@ def test_two_processes_with_disagreeing_clocks_train_as_one_program(uninterrupte
   assert json.loads((tmp_path / "summary.json").read_text())["devices"] == 4
 
 
+def test_members_that_do_not_divide_over_several_processes_are_refused(monkeypatch):
+  from mqes_jax.runner import seed_mesh
+
+  notes = []
+  assert seed_mesh(3, None, notes.append).devices.size == 3 and "3 seeds do not divide" in notes[0]
+  monkeypatch.setattr(jax, "process_count", lambda: 2)
+  with pytest.raises(ValueError, match="3 members .* 4 devices of 2 processes"):
+    seed_mesh(3, None, notes.append)
+  assert seed_mesh(8, None, notes.append).devices.size == 4
+
+
 def test_sharded_chunks_feed_back_with_zero_size_leaves():
   # MJX states hold zero-size leaves (hopper's act, history, eq_active...); left to XLA a chunk returns
   # them replicated, and the next call of the chunk, compiled for seed-sharded inputs, refuses them.
