@@ -74,15 +74,19 @@ def test_two_processes_with_disagreeing_clocks_train_as_one_program(uninterrupte
   worker = os.path.join(os.path.dirname(__file__), "two_process_worker.py")
   cmd = lambda pid: [sys.executable, worker, str(pid), port, json.dumps(CFG.to_dict()), str(tmp_path)]
   logs = [tmp_path / f"process{pid}.log" for pid in (0, 1)]
-  procs = [subprocess.Popen(cmd(pid), env=env, stdout=open(log, "w"), stderr=subprocess.STDOUT)
-           for pid, log in zip((0, 1), logs)]
-  deadline = time.time() + 300
-  # One process failing leaves the other waiting in a collective: stop at the first failure.
-  while time.time() < deadline and any(p.poll() is None for p in procs) and not any(p.poll() for p in procs):
-    time.sleep(0.5)
-  for p in procs:
-    p.kill()
-    p.wait()
+  with open(logs[0], "w") as log0, open(logs[1], "w") as log1:
+    procs = [subprocess.Popen(cmd(pid), env=env, stdout=log, stderr=subprocess.STDOUT)
+             for pid, log in enumerate((log0, log1))]
+    deadline = time.time() + 300
+    # One process failing leaves the other waiting in a collective: stop at the first failure.
+    while time.time() < deadline:
+      codes = [p.poll() for p in procs]
+      if any(codes) or None not in codes:
+        break
+      time.sleep(0.5)
+    for p in procs:
+      p.kill()
+      p.wait()
   outs = [log.read_text() for log in logs]
   codes = [p.returncode for p in procs]
   assert all(c == 0 and f"process {pid} done" in out for pid, (c, out) in enumerate(zip(codes, outs))), "\n".join(
