@@ -5,17 +5,10 @@ import json
 import subprocess
 import sys
 
-import jax
 
-
-def test_train_on_mjx_task_writes_results(tmp_path):
+def test_train_on_mjx_task_writes_results(tmp_path, subprocess_env):
   out = tmp_path / "run"
-  env = None
-  cache = jax.config.jax_compilation_cache_dir
-  if cache:
-    import os
-
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"} | {"JAX_COMPILATION_CACHE_DIR": cache}
+  env = subprocess_env()
   cmd = [sys.executable, "-m", "mqes_jax.cli", "train", "--task", "inverted_pendulum", "--algo", "dsac",
          "--seeds", "2", "--steps", "300", "--warmup-steps", "100", "--hidden-sizes", "32,32",
          "--batch-size", "32", "--num-quantiles", "5", "--out", str(out), "--no-progress"]

@@ -56,7 +56,7 @@ def test_sharded_over_four_devices_equals_one_device(uninterrupted, tmp_path):
   assert json.loads((uninterrupted / "summary.json").read_text())["devices"] == 4
 
 
-def test_two_processes_with_disagreeing_clocks_train_as_one_program(uninterrupted, tmp_path):
+def test_two_processes_with_disagreeing_clocks_train_as_one_program(uninterrupted, tmp_path, subprocess_env):
   # The multi-host path (jax.distributed) as two processes of 2 simulated devices each. A process
   # that stopped or checkpointed on its own clock while the other ran a chunk would leave both
   # waiting in mismatched collectives; process 0 decides for both, and the result is the
@@ -68,9 +68,7 @@ def test_two_processes_with_disagreeing_clocks_train_as_one_program(uninterrupte
   with socket.socket() as s:
     s.bind(("127.0.0.1", 0))
     port = str(s.getsockname()[1])
-  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
-  if jax.config.jax_compilation_cache_dir:
-    env["JAX_COMPILATION_CACHE_DIR"] = jax.config.jax_compilation_cache_dir
+  env = subprocess_env(devices=2)
   worker = os.path.join(os.path.dirname(__file__), "two_process_worker.py")
   cmd = lambda pid: [sys.executable, worker, str(pid), port, json.dumps(CFG.to_dict()), str(tmp_path)]
   logs = [tmp_path / f"process{pid}.log" for pid in (0, 1)]
@@ -208,20 +206,11 @@ def _sweep_cmd(path, out):
           "--checkpoint-every", "0"]
 
 
-def _env():
-  env = dict(os.environ)
-  env.pop("XLA_FLAGS", None)  # one device is enough here
-  cache = jax.config.jax_compilation_cache_dir
-  if cache:
-    env["JAX_COMPILATION_CACHE_DIR"] = cache
-  return env
-
-
-def test_sweep_killed_midway_then_rerun_completes_every_cell_once(tmp_path):
+def test_sweep_killed_midway_then_rerun_completes_every_cell_once(tmp_path, subprocess_env):
   path = tmp_path / "killme.toml"
   path.write_text(textwrap.dedent(SWEEP))
   out = tmp_path / "out"
-  proc = subprocess.Popen(_sweep_cmd(path, out), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+  proc = subprocess.Popen(_sweep_cmd(path, out), env=subprocess_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
   second_cell = out / "point_mass" / "dsac" / "checkpoints"
   deadline = time.time() + 300
   while time.time() < deadline and proc.poll() is None:
@@ -236,7 +225,7 @@ def test_sweep_killed_midway_then_rerun_completes_every_cell_once(tmp_path):
   # a kill can land inside an atomic write; its temporary file must not outlive the rerun
   (out / "point_mass" / "dsac" / ".metrics.csv.tmp99999999").write_text("seed,epoch\n0,")
 
-  done = subprocess.run(_sweep_cmd(path, out), env=_env(), capture_output=True, text=True, timeout=600)
+  done = subprocess.run(_sweep_cmd(path, out), env=subprocess_env(), capture_output=True, text=True, timeout=600)
   assert done.returncode == 0, done.stderr[-2000:]
   assert "point_mass/sac: already finished; skipping" in done.stderr.replace(str(out) + "/", "")
   assert "resuming" in done.stderr
