@@ -3,9 +3,11 @@ import re
 
 # Tests run on the CPU; several tests simulate 4 host devices (sharding tests) and all share the
 # persistent compilation cache so that reruns skip XLA compiles. Tests spend most of their time in
-# XLA compiles, and LLVM's lowest optimisation level makes those about a third shorter on this
-# project's 2-core CPU (tests/README or results: measured 2026-12-17); it also changes rounding, so
-# processes that tests start must get the same flags (`subprocess_env`).
+# XLA compiles, and LLVM's lowest optimisation level shortens those: on this project's 2-core CPU
+# on 2026-12-17, from a cold cache, two compile-bound tests of test_exploring_algorithms took 113 s
+# instead of 174 s, and the whole suite 1,053-1,061 s instead of 1,131-1,285 s (runs that learn for
+# long, like the point_mass thresholds, got slower). It also changes rounding, so processes that
+# tests start must get the same flags (`subprocess_env`).
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=4 --xla_backend_optimization_level=0")
 
