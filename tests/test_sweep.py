@@ -8,6 +8,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -140,6 +141,20 @@ def test_grid_of_traced_settings_runs_as_members(tmp_path):
   assert {(r["seed"], r["exploration_ratio"]) for r in rows} == {(s, g) for s in (0, 1) for g in (0.0, 0.8)}
   shift = {g: [r["shift_sigma_norm"] for r in rows if r["exploration_ratio"] == g and r["epoch"] > 2] for g in (0.0, 0.8)}
   assert max(shift[0.0]) == 0.0 and min(shift[0.8]) > 0.0
+
+
+@pytest.mark.parametrize("path", sorted(Path(__file__).parent.parent.glob("experiments/*.toml")), ids=lambda p: p.stem)
+def test_shipped_sweep_files_load_with_their_tasks_and_algorithms(path):
+  # The README's commands name these files; a typo in one would surface only at launch.
+  import tomllib
+
+  spec = tomllib.loads(path.read_text())
+  sweep = load_sweep(path)
+  assert {t for c in sweep.cells for t in c.task.split("+")} == set(spec["tasks"])  # shared programs join names
+  cell_algos = {a for c in sweep.cells for a in c.algo.split("+")}
+  assert cell_algos == set(spec["algos"]), (cell_algos, spec["algos"])
+  for c in sweep.cells:
+    assert 0 <= c.config.warmup_steps < c.config.steps, (c.name, c.config.warmup_steps, c.config.steps)
 
 
 def test_bad_sweep_files_are_refused_before_compiling(tmp_path):
