@@ -5,7 +5,7 @@ import re
 # persistent compilation cache so that reruns skip XLA compiles. Tests spend most of their time in
 # XLA compiles, and LLVM's lowest optimisation level shortens those: on this project's 2-core CPU
 # on 2026-12-17, from a cold cache, two compile-bound tests of test_exploring_algorithms took 113 s
-# instead of 174 s, and the whole suite 1,053-1,061 s instead of 1,131-1,285 s (runs that learn for
+# instead of 174 s, and the whole suite 962-1,061 s instead of 1,131-1,285 s (runs that learn for
 # long, like the point_mass thresholds, got slower). It also changes rounding, so processes that
 # tests start must get the same flags (`subprocess_env`).
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
