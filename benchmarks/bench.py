@@ -540,7 +540,7 @@ def bench_env(opts: Options, task) -> dict:
                  "env_steps_per_s": batch * steps / st["median_s"], "load_average": _loadavg()})
     _log(f"env step batch {batch}: {rows[-1]['ms_per_batched_step']:.3f} ms per batched step, "
          f"{rows[-1]['env_steps_per_s']:,.0f} env steps/s (compile {compile_s:.1f}s)")
-    del box, states, compiled
+    box = states = compiled = None  # frees this size's buffers
   return {"rows": rows, "what": "jit(scan(vmap(task.step_to))) with uniform random actions; includes the time "
                                 "limit and auto-reset the training loop uses, with the call's reset states drawn "
                                 "in one batched call first (as the loop draws an epoch's); until 2026-12-14 17:10 "
@@ -645,7 +645,7 @@ def bench_buffer(opts: Options, transition_spec) -> dict:
     _log(f"buffer {cap:,}: insert {row['insert_call_us']:.1f} us/call ({row['insert_in_scan_us']:.2f} in scan; "
          f"in place: {row['insert_in_place']}), sample {row['sample_call_us']:.1f} us/call "
          f"({row['sample_in_scan_us']:.2f} in scan); not donated {row['insert_not_donated_us']:.0f} us")
-    del box, buf, insert, scan_ins, sample, scan_s, insert_copy
+    box = buf = insert = scan_ins = sample = scan_s = insert_copy = None  # frees this capacity's buffers
     gc.collect()
   return {"rows": rows, "item_bytes": item_bytes,
           "what": "buffer full (size = capacity); insert jitted with the buffer donated; per call = dispatch "
@@ -802,7 +802,7 @@ def bench_update(opts: Options, matmul: dict | None) -> dict:
                  "reps": st["reps"], "cpu": st.get("cpu"), "load_average": _loadavg()})
     _log(f"update {algo}: {ms:.2f} ms, {flops / 1e6 if flops else float('nan'):.0f} MFLOP, "
          f"{gflops or float('nan'):.1f} GFLOP/s (compile {compile_s:.1f}s); sample+update in scan {scan_ms:.2f} ms")
-    del box, state, compiled, lowered, scan_c
+    box = state = compiled = lowered = scan_c = None  # frees this size's buffers
     gc.collect()
   return {"rows": rows, "what": "the package's update (make_trainer's own function), one seed, batch 256, "
                                 f"jitted with the state donated, {inner} chained calls per timing; FLOPs from "
@@ -833,7 +833,7 @@ def bench_eval(opts: Options) -> dict:
                  "episodes": cfg.eval_episodes, "episode_length": cfg.episode_length, "reps": st["reps"],
                  "load_average": _loadavg()})
     _log(f"eval {seeds} seed(s): {st['median_s']:.3f} s per evaluation (compile {compile_s:.1f}s)")
-    del states, compiled
+    states = compiled = None  # frees this size's buffers
   return {"rows": rows, "what": f"vmap over seeds of Trainer.evaluate: {cfg.eval_episodes} episodes x "
                                 f"{cfg.episode_length} steps, deterministic tanh(mu); the paper protocol runs "
                                 "it after every 100-step epoch"}
@@ -1031,8 +1031,6 @@ def brax_sac_settings(num_timesteps: int, num_evals: int, min_replay_size: int, 
 
 def bench_brax(opts: Options, task) -> dict:
   """brax.training.agents.sac.train on the same environment and settings; evaluation excluded."""
-  import jax
-
   from benchmarks import brax_compat
 
   shim = brax_compat.install()
@@ -1249,7 +1247,7 @@ def render_markdown(results: dict) -> str:
   out.append(f"- command: `{results['command']}`")
   out.append(f"- machine: {m['cpu_model']}, {m['cpu_cores']} cores ({m['cpu_cores_usable']} usable), "
              f"{m['memory_gib']} GiB; device: {m['platform']} / {m['device_kind']} x {m['device_count']}")
-  out.append(f"- versions: " + ", ".join(f"{k} {v}" for k, v in m["versions"].items()))
+  out.append("- versions: " + ", ".join(f"{k} {v}" for k, v in m["versions"].items()))
   out.append(f"- load average (1, 5, 15 min): start {m['load_average_at_start']}, end {results.get('load_average_at_end')}"
              f"; persistent compilation cache: {m['persistent_compilation_cache'] or 'off'}")
   out.append(f"- task {o['task']}; protocol: 1 env per seed, 1 gradient step per env step, batch 256, 256x256, "
@@ -1259,7 +1257,7 @@ def render_markdown(results: dict) -> str:
 
   solver = {k: o.get(k) for k in PHYSICS_FIELDS if o.get(k) is not None}
   if solver:
-    out.append(f"- MJX solver changed from the task's own (changes the physics): "
+    out.append("- MJX solver changed from the task's own (changes the physics): "
                + ", ".join(f"{k} {v}" for k, v in solver.items()))
   if m.get("xla_flags"):
     out.append(f"- XLA_FLAGS: `{m['xla_flags']}`")
