@@ -7,8 +7,8 @@ import re
 # on 2026-12-17, from a cold cache, two compile-bound tests of test_exploring_algorithms took 113 s
 # instead of 174 s, and the whole suite 962-1,061 s instead of 1,131-1,285 s (runs that learn for
 # long, like the point_mass thresholds, got slower; on 2026-12-18 a clean-clone CI replica took
-# 1,275 s with it: the machine's speed varies by as much). It also changes rounding, so processes that
-# tests start must get the same flags (`subprocess_env`).
+# 1,275 s with it: the machine's speed varies by as much). It also changes rounding, so processes
+# that tests start must get the same flags (`subprocess_env`).
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=4 --xla_backend_optimization_level=0")
 
