@@ -65,10 +65,13 @@ packer_pid=$!
 # A warm machine keeps checkpoints of unfinished cells only until it is given back: name them, so
 # a call for other tasks does not leave one behind unawares (on 2026-12-15 a sparse halfcheetah run
 # stopped at 87.5k of 125k steps was left so, and lost with the machine).
-for ck in "$work"/*/*/checkpoints; do
-  [ -d "$ck" ] || continue; run=${ck%/checkpoints}
-  [ -e "$run/summary.json" ] || echo "NOTE: unfinished, checkpointed: ${run#$work/} (rerun its task to resume it)" | tee -a "$logs/card.txt"
-done
+note_unfinished() {
+  for ck in "$work"/*/*/checkpoints; do
+    [ -d "$ck" ] || continue; run=${ck%/checkpoints}
+    [ -e "$run/summary.json" ] || echo "NOTE: $1: ${run#$work/} (rerun its task to resume it)" | tee -a "$logs/card.txt"
+  done
+}
+note_unfinished "unfinished, checkpointed"
 pids=()
 left=$(( deadline - ($(date +%s) - start) ))
 for tasks in $tasksets; do for a in $groups; do
@@ -88,5 +91,8 @@ wait "${pids[@]}"  # the sweeps only: a bare `wait` would also wait for the nvid
 kill $util_pid 2>/dev/null  # (already gone if nvidia-smi could not run)
 [ "${MPS:-0}" = 1 ] && mps_stop
 echo "total wall_s=$(( $(date +%s) - start ))" | tee -a "$logs/walls.txt"
+# Said at the end too (and packed): on 2026-12-19 a log's "cells done 1/1" (since reworded: "cells
+# finished 0/1") was read as a finished cell, and the next call of the warm chain went to another task.
+note_unfinished "still unfinished after this call, checkpointed"
 touch "$work/.runs_done"; wait "$packer_pid"
 ls -la "$OUT/table3.tgz"; tail -n 3 "$logs"/*.log

@@ -308,7 +308,8 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
   if resume and (out / "summary.json").exists() and _config_matches(out, record):
     log(f"{out}: already finished; skipping")
     return {"summary": json.loads((out / "summary.json").read_text()), "states": None,
-            "rows": _read_rows(out / "metrics.csv", config.num_epochs), "trainer": None, "skipped": True}
+            "rows": _read_rows(out / "metrics.csv", config.num_epochs), "trainer": None, "skipped": True,
+            "epoch": config.num_epochs, "epochs_run": 0}
 
   trainer = make_trainer(config, behaviour_algos=behaviour_algos(grid), member_tasks=member_tasks(grid))
   n = len(members)
@@ -383,7 +384,7 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
     if checkpoint.latest_epoch(out) != epoch:
       checkpoint.save(out, epoch, states)
     return {"summary": None, "states": states, "rows": rows, "trainer": trainer, "skipped": False,
-            "compile_s": compile_s}
+            "compile_s": compile_s, "epoch": epoch, "epochs_run": epoch - first_epoch}
 
   final = {}
   for r in rows:
@@ -407,4 +408,4 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
   if jax.process_index() == 0:
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
   return {"summary": summary, "states": states, "rows": rows, "trainer": trainer, "skipped": False,
-          "compile_s": compile_s}
+          "compile_s": compile_s, "epoch": epoch, "epochs_run": epoch - first_epoch}

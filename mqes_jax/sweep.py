@@ -106,6 +106,14 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
   for field, where in ((GRID_ALGO, "algorithms in 'algos'"), (GRID_TASK, "tasks in 'tasks'")):
     if field in grid_spec:
       raise ValueError(f"{path}: grid.{field} is not allowed; list {where} (and set share_programs)")
+  # The sweep sets these per cell from its top level: inside a settings table they would be overwritten.
+  sections = [("config", spec.get("config", {}))] + [
+      (f"{kind}.{name}", table) for kind in ("task", "algo") for name, table in spec.get(kind, {}).items()]
+  for where, table in sections:
+    misplaced = sorted(set(table) & {"task", "algo", "seeds", "seed"})
+    if misplaced:
+      raise ValueError(f"{path}: [{where}] sets {misplaced}, which the sweep sets for each cell; put seeds and "
+                       f"seed at the top level and list tasks and algorithms in 'tasks' and 'algos'")
   share = spec.get("share_programs", False)
   if not isinstance(share, bool):
     raise ValueError(f"{path}: share_programs must be true or false, got {share!r}")
@@ -181,6 +189,7 @@ def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s
   steps_done = 0
   total = sum(c.config.steps * c.config.seeds * max(1, len(c.grid)) for c in sweep.cells)
   summaries = []
+  finished = 0  # cells whose every step is done (this call or before)
   compile_s = 0.0  # the last cell's compile: the next one is assumed to take as long
   for i, cell in enumerate(sweep.cells):
     if stop_at is not None and agreed(time.time() + compile_s >= stop_at):
@@ -193,22 +202,35 @@ def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s
     result = train_run(cell.config, sweep.out / cell.task / cell.algo, progress=progress, log=log,
                        grid=list(cell.grid) or None, checkpoint_every_s=checkpoint_every_s, stop_at=stop_at)
     summaries.append(result["summary"])
-    steps = cell.config.steps * cell.config.seeds * max(1, len(cell.grid))
+    members = cell.config.seeds * max(1, len(cell.grid))
+    steps = cell.config.steps * members
+    # Only the steps this call ran count toward the rate; a resumed cell's earlier ones are not left.
+    epochs_run, epoch = result.get("epochs_run"), result.get("epoch")
+    ran = steps if epochs_run is None else epochs_run * cell.config.steps_per_epoch * members
     if result.get("skipped"):
       total -= steps
     else:
-      steps_done += steps
+      if epochs_run is not None and epoch is not None:
+        total -= (epoch - epochs_run) * cell.config.steps_per_epoch * members
+      steps_done += ran
       compile_s = float(result.get("compile_s") or 0.0)
+    if result["summary"] is not None:
+      finished += 1
+    else:  # stopped at the deadline: say so, so a log's last lines never read as a finished cell
+      at = "" if epoch is None else f" at {epoch * cell.config.steps_per_epoch:,} of {cell.config.steps:,} steps"
+      log(f"{cell.name}: not finished, stopped{at}, checkpointed (run the sweep again to resume it)")
     elapsed = time.perf_counter() - t0
     rate = steps_done / elapsed if steps_done else float("nan")
     left = total - steps_done
-    log(f"cells done {i + 1}/{len(sweep.cells)}; {rate:,.0f} env steps/s over this sweep; "
-        f"about {left / rate:,.0f}s left" if steps_done else f"cells done {i + 1}/{len(sweep.cells)}")
+    head = f"cells finished {finished}/{len(sweep.cells)} (after cell {i + 1})"
+    log(f"{head}; {rate:,.0f} env steps/s over this sweep; about {left / rate:,.0f}s of steps left"
+        if steps_done else head)
   written = None
   if jax.process_index() == 0:  # the one writer, as of each run's files
     written = report(sweep.out, sweep.out / "report")
     log(f"report: {sweep.out / 'report'}")
-  return {"out": str(sweep.out), "cells": len(sweep.cells), "summaries": summaries, "report": written}
+  return {"out": str(sweep.out), "cells": len(sweep.cells), "finished": finished, "summaries": summaries,
+          "report": written}
 
 
 def add_arguments(parser) -> None:
@@ -263,5 +285,5 @@ def run(ns) -> int:
   stop_at = None if ns.stop_after is None else time.time() + ns.stop_after
   result = run_sweep(sweep, progress=not ns.no_progress, log=lambda m: print(m, file=sys.stderr),
                      checkpoint_every_s=ns.checkpoint_every, stop_at=stop_at)
-  print(json.dumps({"out": result["out"], "cells": result["cells"]}))
+  print(json.dumps({"out": result["out"], "cells": result["cells"], "finished": result["finished"]}))
   return 0

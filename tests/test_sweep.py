@@ -168,6 +168,9 @@ def test_bad_sweep_files_are_refused_before_compiling(tmp_path):
   f.write_text('tasks = ["point_mass"]\nalgos = ["sac"]\n[config]\nstepz = 3\n')
   with pytest.raises(ValueError, match="unknown setting.*'stepz'"):
     load_sweep(f)
+  f.write_text('tasks = ["point_mass"]\nalgos = ["sac"]\n[config]\nseeds = 2\n')  # would be overwritten by 5
+  with pytest.raises(ValueError, match=r"\[config\] sets \['seeds'\].*top level"):
+    load_sweep(f)
 
 
 def test_share_programs_runs_all_algorithms_of_a_task_in_one_program(tmp_path):
@@ -335,3 +338,32 @@ def test_a_cell_whose_compile_would_end_past_the_deadline_is_not_started(tmp_pat
   now[0], started[:] = 0.0, []
   sweep_module.run_sweep(load_sweep(spec), progress=False, log=logs.append, stop_at=260.0)
   assert started == ["sac", "dsac"]
+
+
+def test_a_cell_stopped_at_the_deadline_is_logged_as_not_finished(tmp_path, monkeypatch):
+  # A (stubbed) run resumed at epoch 2 that ran 3 more epochs in 100 s and stopped short: the sweep
+  # must not count it finished, and its rate and time left count only the steps this call ran.
+  import types
+
+  import mqes_jax.runner as runner
+  import mqes_jax.report as report_module
+  from mqes_jax import sweep as sweep_module
+
+  now = [0.0]
+
+  def fake_train_run(config, out, **kwargs):
+    now[0] += 100.0
+    return {"summary": None, "skipped": False, "compile_s": 10.0, "epoch": 5, "epochs_run": 3}
+
+  monkeypatch.setattr(sweep_module, "time", types.SimpleNamespace(time=lambda: now[0], perf_counter=lambda: now[0]))
+  monkeypatch.setattr(runner, "train_run", fake_train_run)
+  monkeypatch.setattr(report_module, "report", lambda *a, **k: {})
+  spec = tmp_path / "s.toml"
+  spec.write_text(f'name = "s"\ntasks = ["point_mass"]\nalgos = ["sac"]\nseeds = 2\nout = "{tmp_path / "out"}"\n'
+                  '[config]\nsteps = 1000\nsteps_per_epoch = 100\n')
+  logs = []
+  result = sweep_module.run_sweep(load_sweep(spec), progress=False, log=logs.append)
+  assert result["finished"] == 0 and result["cells"] == 1
+  assert "point_mass/sac: not finished, stopped at 500 of 1,000 steps, checkpointed" in "\n".join(logs)
+  # 3 epochs x 100 steps x 2 seeds = 600 steps in 100 s; 5 epochs x 100 x 2 = 1,000 left: 167 s
+  assert logs[-2] == "cells finished 0/1 (after cell 1); 6 env steps/s over this sweep; about 167s of steps left"
