@@ -11,7 +11,7 @@ File format (TOML)::
     name = "smoke"              # default output directory: runs/<name>
     tasks = ["point_mass"]
     algos = ["sac", "dsac"]
-    seeds = 2
+    seeds = 2                   # and seed (the first seed id): here only, not in the tables below
 
     [config]                    # any `mqes-jax train` setting, for every cell
     steps = 2000
