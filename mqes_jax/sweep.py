@@ -202,23 +202,18 @@ def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s
     result = train_run(cell.config, sweep.out / cell.task / cell.algo, progress=progress, log=log,
                        grid=list(cell.grid) or None, checkpoint_every_s=checkpoint_every_s, stop_at=stop_at)
     summaries.append(result["summary"])
-    members = cell.config.seeds * max(1, len(cell.grid))
-    steps = cell.config.steps * members
-    # Only the steps this call ran count toward the rate; a resumed cell's earlier ones are not left.
-    epochs_run, epoch = result.get("epochs_run"), result.get("epoch")
-    ran = steps if epochs_run is None else epochs_run * cell.config.steps_per_epoch * members
-    if result.get("skipped"):
-      total -= steps
-    else:
-      if epochs_run is not None and epoch is not None:
-        total -= (epoch - epochs_run) * cell.config.steps_per_epoch * members
-      steps_done += ran
+    # Only the steps this call ran count toward the rate; those done before it (all of a finished
+    # cell's, a resumed cell's first epochs) are not left to do.
+    epoch_steps = cell.config.steps_per_epoch * cell.config.seeds * max(1, len(cell.grid))
+    total -= (result["epoch"] - result["epochs_run"]) * epoch_steps
+    steps_done += result["epochs_run"] * epoch_steps
+    if not result.get("skipped"):
       compile_s = float(result.get("compile_s") or 0.0)
     if result["summary"] is not None:
       finished += 1
     else:  # stopped at the deadline: say so, so a log's last lines never read as a finished cell
-      at = "" if epoch is None else f" at {epoch * cell.config.steps_per_epoch:,} of {cell.config.steps:,} steps"
-      log(f"{cell.name}: not finished, stopped{at}, checkpointed (run the sweep again to resume it)")
+      log(f"{cell.name}: not finished, stopped at {result['epoch'] * cell.config.steps_per_epoch:,} of "
+          f"{cell.config.steps:,} steps, checkpointed (run the sweep again to resume it)")
     elapsed = time.perf_counter() - t0
     rate = steps_done / elapsed if steps_done else float("nan")
     left = total - steps_done

@@ -323,7 +323,8 @@ def test_a_cell_whose_compile_would_end_past_the_deadline_is_not_started(tmp_pat
   def fake_train_run(config, out, **kwargs):
     started.append(config.algo)
     now[0] += 100.0
-    return {"summary": {"compile_s": 100.0}, "skipped": False, "compile_s": 100.0}
+    return {"summary": {"compile_s": 100.0}, "skipped": False, "compile_s": 100.0,
+            "epoch": config.num_epochs, "epochs_run": config.num_epochs}
 
   monkeypatch.setattr(sweep_module, "time", types.SimpleNamespace(time=clock, perf_counter=clock))
   monkeypatch.setattr(runner, "train_run", fake_train_run)
