@@ -15,7 +15,8 @@
 #        numbers in about half the sequential steps; add e.g. "--set physics_iterations=1" here),
 #        CHECKPOINT_S (120; each run also stops itself, checkpointed, 15 s before the deadline after
 #        its last chunk that fits), MPS (1: start NVIDIA's multi-process service first, so the
-#        processes' small kernels can run at once instead of taking turns; not yet measured; if the
+#        processes' small kernels can run at once instead of taking turns: seen for the environment step
+#        on an H200, 2026-12-20, benchmarks/results/gpu-concurrency-h200-20261220/; if the
 #        service does not start or a jax process cannot use the card under it, the call runs without it),
 #        PACK_S (60: the archive below is rewritten this often, so a call cut at the device's limit
 #        still returns what had finished), SWEEP_FILE (experiments/table3.toml)
