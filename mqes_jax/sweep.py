@@ -189,7 +189,6 @@ def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s
   steps_done = 0
   total = sum(c.config.steps * c.config.seeds * max(1, len(c.grid)) for c in sweep.cells)
   summaries = []
-  finished = 0  # cells whose every step is done (this call or before)
   compile_s = 0.0  # the last cell's compile: the next one is assumed to take as long
   for i, cell in enumerate(sweep.cells):
     if stop_at is not None and agreed(time.time() + compile_s >= stop_at):
@@ -209,14 +208,13 @@ def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s
     steps_done += result["epochs_run"] * epoch_steps
     if not result.get("skipped"):
       compile_s = float(result.get("compile_s") or 0.0)
-    if result["summary"] is not None:
-      finished += 1
-    else:  # stopped at the deadline: say so, so a log's last lines never read as a finished cell
+    if result["summary"] is None:  # stopped at the deadline: say so, so a log's last lines never read as a finished cell
       log(f"{cell.name}: not finished, stopped at {result['epoch'] * cell.config.steps_per_epoch:,} of "
           f"{cell.config.steps:,} steps, checkpointed (run the sweep again to resume it)")
     elapsed = time.perf_counter() - t0
     rate = steps_done / elapsed if steps_done else float("nan")
     left = total - steps_done
+    finished = sum(s is not None for s in summaries)  # every step done, in this call or before
     head = f"cells finished {finished}/{len(sweep.cells)} (after cell {i + 1})"
     log(f"{head}; {rate:,.0f} env steps/s over this sweep; about {left / rate:,.0f}s of steps left"
         if steps_done else head)
@@ -224,7 +222,8 @@ def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s
   if jax.process_index() == 0:  # the one writer, as of each run's files
     written = report(sweep.out, sweep.out / "report")
     log(f"report: {sweep.out / 'report'}")
-  return {"out": str(sweep.out), "cells": len(sweep.cells), "finished": finished, "summaries": summaries,
+  return {"out": str(sweep.out), "cells": len(sweep.cells),
+          "finished": sum(s is not None for s in summaries), "summaries": summaries,
           "report": written}
 
 
