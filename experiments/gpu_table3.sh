@@ -29,7 +29,9 @@
 # within its idle window resumes the cells from their last checkpoint; a fresh machine starts them
 # again. The small files (config.json, metrics.csv, summary.json, the sweep's report) and each
 # run's log come back as one archive, $OUT/table3.tgz (the device returns at most 8 files, 2
-# folders deep); unpack it here with `tar xzf table3.tgz -C results/table3`.
+# folders deep); unpack it here with `tar xzf table3.tgz -C results/table3`. The compilation cache
+# comes back as $OUT/jax_cache.tgz: `mkdir -p .jax_cache_carry && tar xzf jax_cache.tgz -C
+# .jax_cache_carry` here, and `carry: [".whl", ".jax_cache_carry"]` in later calls.
 set -u
 start=$(date +%s)
 source benchmarks/device_setup.sh || exit 1
@@ -96,4 +98,10 @@ echo "total wall_s=$(( $(date +%s) - start ))" | tee -a "$logs/walls.txt"
 # finished 0/1") was read as a finished cell, and the next call of the warm chain went to another task.
 note_unfinished "still unfinished after this call, checkpointed"
 touch "$work/.runs_done"; wait "$packer_pid"
+# The compilation cache, for later sessions' fresh machines (benchmarks/device_setup.sh); entries are
+# zstd-compressed already, and a file over 16 MiB would not come back.
+if (cd "$JAX_COMPILATION_CACHE_DIR" && tar czf "$OUT/jax_cache.tgz.part" .); then
+  if [ "$(stat -c %s "$OUT/jax_cache.tgz.part")" -lt 15000000 ]; then mv -f "$OUT/jax_cache.tgz.part" "$OUT/jax_cache.tgz"
+  else echo "NOTE: the compilation cache is over 15 MB and is not returned" >&2; rm -f "$OUT/jax_cache.tgz.part"; fi
+fi
 ls -la "$OUT/table3.tgz"; tail -n 3 "$logs"/*.log
