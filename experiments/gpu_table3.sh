@@ -100,8 +100,10 @@ note_unfinished "still unfinished after this call, checkpointed"
 touch "$work/.runs_done"; wait "$packer_pid"
 # The compilation cache, for later sessions' fresh machines (benchmarks/device_setup.sh); entries are
 # zstd-compressed already, and a file over 16 MiB would not come back.
-if (cd "$JAX_COMPILATION_CACHE_DIR" && tar czf "$OUT/jax_cache.tgz.part" .); then
-  if [ "$(stat -c %s "$OUT/jax_cache.tgz.part")" -lt 15000000 ]; then mv -f "$OUT/jax_cache.tgz.part" "$OUT/jax_cache.tgz"
-  else echo "NOTE: the compilation cache is over 15 MB and is not returned" >&2; rm -f "$OUT/jax_cache.tgz.part"; fi
+if (cd "$JAX_COMPILATION_CACHE_DIR" && tar czf "$OUT/jax_cache.tgz.part" .) \
+    && [ "$(stat -c %s "$OUT/jax_cache.tgz.part")" -lt 15000000 ]; then
+  mv -f "$OUT/jax_cache.tgz.part" "$OUT/jax_cache.tgz"
+else
+  rm -f "$OUT/jax_cache.tgz.part"; echo "NOTE: no compilation cache returned (none written, or over 15 MB)" >&2
 fi
 ls -la "$OUT/table3.tgz"; tail -n 3 "$logs"/*.log
