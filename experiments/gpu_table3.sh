@@ -48,6 +48,7 @@ if [ "${MPS:-0}" = 1 ]; then
   else echo "MPS did not start or could not serve a process ($logs/mps_start.txt): running without it" | tee -a "$logs/card.txt"; MPS=0
   fi
 fi
+max_back=15000000  # bytes: the device returns files of 16 MiB at most
 pack() {  # the small files as one archive, replaced atomically (a cut call returns the last whole one)
   # Results at any size (the ant pair's metrics.csv, 40 members x 500 epochs, is over 4 MB and was
   # lost to a size cap on 2026-12-15; it compresses about 2.5x); only logs are capped.
@@ -56,7 +57,7 @@ pack() {  # the small files as one archive, replaced atomically (a cut call retu
     -size -4M -print0 \) | tar czf "$OUT/table3.tgz.part" --null -T - \
     && mv -f "$OUT/table3.tgz.part" "$OUT/table3.tgz")
   local size; size=$(stat -c %s "$OUT/table3.tgz" 2>/dev/null || echo 0)
-  [ "$size" -lt 15000000 ] || echo "WARNING: table3.tgz is $size bytes; the device returns files of 16 MiB at most" >&2
+  [ "$size" -lt "$max_back" ] || echo "WARNING: table3.tgz is $size bytes; the device returns files of 16 MiB at most" >&2
 }
 # The packer is the archive's only writer: at the end it is told to pack once more and stop.
 rm -f "$work/.runs_done"
@@ -99,9 +100,9 @@ echo "total wall_s=$(( $(date +%s) - start ))" | tee -a "$logs/walls.txt"
 note_unfinished "still unfinished after this call, checkpointed"
 touch "$work/.runs_done"; wait "$packer_pid"
 # The compilation cache, for later sessions' fresh machines (benchmarks/device_setup.sh); entries are
-# zstd-compressed already, and a file over 16 MiB would not come back.
+# zstd-compressed already.
 if (cd "$JAX_COMPILATION_CACHE_DIR" && tar czf "$OUT/jax_cache.tgz.part" .) \
-    && [ "$(stat -c %s "$OUT/jax_cache.tgz.part")" -lt 15000000 ]; then
+    && [ "$(stat -c %s "$OUT/jax_cache.tgz.part")" -lt "$max_back" ]; then
   mv -f "$OUT/jax_cache.tgz.part" "$OUT/jax_cache.tgz"
 else
   rm -f "$OUT/jax_cache.tgz.part"; echo "NOTE: no compilation cache returned (none written, or over 15 MB)" >&2
