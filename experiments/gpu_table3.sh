@@ -15,9 +15,10 @@
 #        numbers in about half the sequential steps; add e.g. "--set physics_iterations=1" here),
 #        CHECKPOINT_S (120; each run also stops itself, checkpointed, 15 s before the deadline after
 #        its last chunk that fits), MPS (1: start NVIDIA's multi-process service first, so the
-#        processes' small kernels can run at once instead of taking turns: seen for the environment step
-#        on an H200, 2026-12-20, benchmarks/results/gpu-concurrency-h200-20261220/; if the
-#        service does not start or a jax process cannot use the card under it, the call runs without it),
+#        processes' small kernels can run at once instead of taking turns: seen on an H200 on
+#        2026-12-20 for the environment step (benchmarks/results/gpu-concurrency-h200-20261220/) and
+#        for two Table 3 programs (results/README.md, speed); if the service does not start or a jax
+#        process cannot use the card under it, the call runs without it),
 #        PACK_S (60: the archive below is rewritten this often, so a call cut at the device's limit
 #        still returns what had finished), SWEEP_FILE (experiments/table3.toml)
 #
@@ -105,6 +106,6 @@ if (cd "$JAX_COMPILATION_CACHE_DIR" && tar czf "$OUT/jax_cache.tgz.part" .) \
     && [ "$(stat -c %s "$OUT/jax_cache.tgz.part")" -lt "$max_back" ]; then
   mv -f "$OUT/jax_cache.tgz.part" "$OUT/jax_cache.tgz"
 else
-  rm -f "$OUT/jax_cache.tgz.part"; echo "NOTE: no compilation cache returned (none written, or over 15 MB)" >&2
+  rm -f "$OUT/jax_cache.tgz.part"; echo "NOTE: no compilation cache returned (none written, or $max_back bytes or more)" >&2
 fi
 ls -la "$OUT/table3.tgz"; tail -n 3 "$logs"/*.log
