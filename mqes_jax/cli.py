@@ -143,10 +143,12 @@ def main(argv: Sequence[str] | None = None) -> int:
   if ns.command == "train":
     return cmd_train(ns)
   if ns.command == "tasks":
-    from mqes_jax.envs import task_descriptions
+    from mqes_jax.envs import task_descriptions, task_spec
 
+    print(f"{'task':28s} {'source':10s} {'backends':12s} description")
     for name, desc in task_descriptions().items():
-      print(f"{name:28s} {desc}")
+      spec = task_spec(name)
+      print(f"{name:28s} {spec.source:10s} {','.join(spec.backends) or '-':12s} {desc}")
     return 0
   if ns.command == "algos":
     from mqes_jax.algorithms import ALGORITHMS

@@ -37,7 +37,7 @@ class LearningHyperparams:
 
 
 PHYSICS_FIELDS = ("physics_iterations", "physics_ls_iterations")
-"""TrainConfig fields that change the task's MJX physics (None: the task's own)."""
+"""TrainConfig fields that change the task's physics (None: the task's own)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,6 +82,12 @@ class TrainConfig:
   """MJX constraint-solver iterations (the model's `opt.iterations`). None keeps the task's own: Brax sets 1 for ant and humanoid on MJX and keeps the XML's value elsewhere (4 for hopper, walker2d and halfcheetah). Fewer iterations make a GPU step much faster, and they change the physics, so report any change (`mqes-jax report` names such runs as a task of their own). Sparse variants keep the thresholds calibrated under the task's own settings."""
   physics_ls_iterations: Optional[int] = None
   """MJX line-search steps per solver iteration (the model's `opt.ls_iterations`). None keeps the task's own: 4 for Brax's ant and humanoid, MuJoCo's 50 elsewhere. It changes the physics, like physics_iterations."""
+  physics: Optional[str] = None
+  """Physics backend that steps the task's MuJoCo model: `mujoco` (MuJoCo C in float64 on the host's cores, called from inside the compiled loop; equals Gymnasium's own environment) or `mjx` (MuJoCo XLA, float32, on the device). None: the task's default, mujoco for the gym_* tasks and mjx for Brax's (which run on mjx only). `mqes-jax tasks` lists each task's backends."""
+  physics_threads: Optional[int] = None
+  """Host threads of the mujoco backend's thread pool. None: all cores."""
+  gym_model: str = "v5"
+  """Model XML of the gym_* tasks: v5 (Gymnasium's current one) or v4 (the model the paper's v2 tasks used, where v5 changed it: Walker2d's foot friction, Pusher's object density)."""
   epochs_per_chunk: int = 10
   """Epochs per compiled host call (metrics are written after each); rounded down to a divisor of the epoch count."""
   learning: LearningHyperparams = LearningHyperparams()
@@ -158,6 +164,13 @@ class TrainConfig:
       from mqes_jax.envs import check_physics_task
 
       check_physics_task(self.task)
+    from mqes_jax.envs import task_backend
+
+    task_backend(self.task, self.physics)
+    if self.physics_threads is not None and (not isinstance(self.physics_threads, int) or self.physics_threads < 1):
+      raise ValueError(f"physics_threads must be an integer >= 1 or None (all cores), got {self.physics_threads!r}")
+    if self.gym_model not in ("v5", "v4"):
+      raise ValueError(f"gym_model must be v5 or v4, got {self.gym_model!r}")
     if self.buffer_capacity is not None and self.buffer_capacity < 1:
       raise ValueError(f"buffer_capacity must be >= 1, got {self.buffer_capacity}")
     if not self.hidden_sizes or any(h < 1 for h in self.hidden_sizes):

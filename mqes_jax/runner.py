@@ -218,6 +218,23 @@ def seed_mesh(num_seeds: int, devices=None, log=print):
   return jax.sharding.Mesh(np.array(devices[:n]), ("seeds",))
 
 
+def host_physics_devices(config: TrainConfig, devices=None, log=print):
+  """The devices a run may shard over: with the mujoco backend, one. Its one host call per loop
+  iteration steps every member's simulations on the host's cores, so more devices would only
+  split that call; across processes it cannot run at all (refused before compiling)."""
+  from mqes_jax.envs import task_backend
+
+  if task_backend(config.task, config.physics) != "mujoco":
+    return devices
+  if jax.process_count() > 1:
+    raise ValueError("physics=mujoco steps the simulations on one host, so it cannot run under jax.distributed "
+                     f"({jax.process_count()} processes); use physics=mjx")
+  devices = list(jax.local_devices() if devices is None else devices)
+  if len(devices) > 1:
+    log(f"note: physics=mujoco steps every member on the host; using 1 of {len(devices)} devices")
+  return devices[:1]
+
+
 def seed_sharding(mesh) -> jax.sharding.NamedSharding:
   """Every leaf's leading (member) axis split across the mesh; nothing else is split."""
   return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seeds"))
@@ -318,7 +335,7 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
       f"{n * config.capacity * item_bytes / 2**20:,.1f} MiB")
 
   t_start = time.perf_counter()
-  mesh = seed_mesh(n, devices, log)
+  mesh = seed_mesh(n, host_physics_devices(config, devices, log), log)
   # States are created already sharded: on several hosts each process holds only its own seeds.
   init = jax.jit(jax.vmap(trainer.init), out_shardings=seed_sharding(mesh))
   inputs = member_inputs(config, members)

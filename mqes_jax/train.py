@@ -203,7 +203,7 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
   critic = "quantile" if "quantile" in kinds else "scalar"
   mixed = len(set(kinds)) > 1
   task = task or make_task(env_task, config.episode_length, config.physics_iterations,
-                           config.physics_ls_iterations)
+                           config.physics_ls_iterations, config.physics, config.physics_threads, config.gym_model)
   if any(dense_rewards):  # indexed by task_index: which members take the dense reward
     dense_members = jnp.asarray(dense_rewards)
 
@@ -365,6 +365,8 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
 
     state, update_metrics = jax.lax.cond(learn, learn_steps, skip_steps, state)
     step_metrics = dict(done=info.done, episode_return=info.episode_return, **update_metrics, **diagnostics)
+    if "physics_unstable" in stepped.metrics:  # simulations MuJoCo flagged unstable (episode ended)
+      step_metrics["physics_unstable"] = stepped.metrics["physics_unstable"]
     if evaluation is None:
       return state, step_metrics
     return state, step_metrics, episodes
@@ -424,8 +426,11 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
         jnp.arange(config.iterations_per_epoch, dtype=jnp.int32))
     done = m.pop("done")
     returns = m.pop("episode_return")
+    unstable = m.pop("physics_unstable", None)
     episodes = jnp.sum(done)
     metrics = {k: jnp.mean(v) for k, v in m.items()}
+    if unstable is not None:
+      metrics["physics_unstable"] = jnp.sum(unstable).astype(jnp.int32)
     # Mean return of the training episodes that ended in this epoch (NaN if none did).
     metrics["train_return"] = jnp.where(episodes > 0, jnp.sum(done * returns) / jnp.maximum(episodes, 1), jnp.nan)
     metrics["train_episodes"] = episodes.astype(jnp.int32)
@@ -450,7 +455,7 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
   # jaxlib's batched LAPACK can deadlock there at large batches), where groups of members run one
   # after another (``lax.map``), each group vmapped: as fast on a compute-bound CPU (README, Known issues).
   envs_per_member = num_envs + config.eval_episodes if config.overlap_evaluation else max(num_envs, config.eval_episodes)
-  member_group = physics_group_size(env_task, envs_per_member)
+  member_group = physics_group_size(env_task, envs_per_member, physics=config.physics)
 
   def over_members(f):
     """``f(state, epoch_index)`` over a leading member axis of ``state``, in ``member_group``s."""

@@ -1,4 +1,4 @@
-"""Environments: Brax MJX tasks with time limits, auto-reset and the task variants."""
+"""Environments: Brax's and Gymnasium's tasks, physics backends, time limits, auto-reset, variants."""
 
 from mqes_jax.envs.tasks import (
     CPU_MAX_PHYSICS_BATCH,
@@ -9,8 +9,10 @@ from mqes_jax.envs.tasks import (
     make_task,
     physics_group_size,
     register_task,
+    task_backend,
     task_descriptions,
     task_names,
+    task_spec,
 )
 from mqes_jax.envs.time_limit import EpisodeFns, EpisodeState, StepInfo, Transition, make_episode_fns
 
@@ -28,6 +30,8 @@ __all__ = [
     "make_task",
     "physics_group_size",
     "register_task",
+    "task_backend",
     "task_descriptions",
+    "task_spec",
     "task_names",
 ]

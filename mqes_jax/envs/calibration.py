@@ -133,7 +133,7 @@ def calibrate(task: str, episodes: int | None = None, seed: int = 0, policies: i
   seconds = time.perf_counter() - t0
   samples = np.asarray(samples)
   record = {
-      "task": f"sparse_{base}",
+      "task": sparse.sparse_name(base),
       "quantity": sparse.QUANTITIES[base][1],
       "threshold": round(float(value), 6),
       "quantile": QUANTILE,

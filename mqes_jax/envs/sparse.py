@@ -46,7 +46,7 @@ import jax.numpy as jnp
 
 THRESHOLDS_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "sparse_thresholds.json")
 
-PAPER_THRESHOLDS = {  # the paper's Table 2 (gym v2 tasks)
+_PAPER = {  # the paper's Table 2 (gym v2 tasks)
     "ant": 0.13,
     "hopper": 0.605,
     "halfcheetah": 3.5,
@@ -54,8 +54,15 @@ PAPER_THRESHOLDS = {  # the paper's Table 2 (gym v2 tasks)
     "humanoid": 0.17,
     "humanoidstandup": 0.18,
 }
+PAPER_THRESHOLDS = _PAPER | {f"gym_{k}": v for k, v in _PAPER.items()}
+"""The paper's threshold of each base task, Brax's and Gymnasium's versions alike."""
 
 SPARSE_BASES = tuple(PAPER_THRESHOLDS)
+
+
+def sparse_name(base: str) -> str:
+  """``hopper`` -> ``sparse_hopper``; ``gym_hopper`` -> ``gym_sparse_hopper``."""
+  return f"gym_sparse_{base[4:]}" if base.startswith("gym_") else f"sparse_{base}"
 
 
 def _metric(name: str) -> Callable:
@@ -79,6 +86,13 @@ QUANTITIES: dict[str, tuple[Callable, str]] = {
     "walker2d": (_metric("x_velocity"), "torso forward (x) velocity, metrics['x_velocity']"),
     "humanoid": (_metric("x_velocity"), "centre-of-mass forward (x) velocity, metrics['x_velocity']"),
     "humanoidstandup": (_torso_rise, "torso upward velocity, (z_after - z_before) / dt"),
+    # Gymnasium's tasks report their velocities as metrics (envs/gym_tasks.py), from float64 positions.
+    "gym_ant": (_metric("x_velocity"), "torso forward (x) velocity, (x_after - x_before) / dt"),
+    "gym_hopper": (_metric("x_velocity"), "torso forward (x) velocity, (x_after - x_before) / dt"),
+    "gym_halfcheetah": (_metric("x_velocity"), "torso forward (x) velocity, (x_after - x_before) / dt"),
+    "gym_walker2d": (_metric("x_velocity"), "torso forward (x) velocity, (x_after - x_before) / dt"),
+    "gym_humanoid": (_metric("x_velocity"), "centre-of-mass forward (x) velocity, as Humanoid-v5's reward"),
+    "gym_humanoidstandup": (_metric("z_velocity"), "torso upward velocity, (z_after - z_before) / dt"),
     # not a paper task: the pure-JAX test task, rewarded within POINT_MASS_RADIUS of its goal
     "point_mass": (lambda env, prev, nxt: -nxt.metrics["distance"], "minus the distance to the goal"),
 }
@@ -86,12 +100,20 @@ POINT_MASS_RADIUS = 0.2
 """sparse_point_mass's fixed threshold (-distance >= -radius); a test task, not calibrated."""
 
 
+def strip_sparse(task: str) -> str:
+  """``sparse_ant`` -> ``ant``, ``gym_sparse_ant`` -> ``gym_ant``; other names unchanged."""
+  if task.startswith("gym_sparse_"):
+    return "gym_" + task[len("gym_sparse_"):]
+  return task.removeprefix("sparse_")
+
+
 def base_name(task: str) -> str:
-  """``sparse_ant`` or ``ant`` -> ``ant``; raises a ValueError for tasks without a sparse version."""
-  name = task[len("sparse_"):] if task.startswith("sparse_") else task
+  """``sparse_ant`` or ``ant`` -> ``ant`` (``gym_sparse_ant`` -> ``gym_ant``); raises a ValueError for
+  tasks without a sparse version."""
+  name = strip_sparse(task)
   if name not in QUANTITIES:
     raise ValueError(f"no sparse version of {task!r}; choose from: "
-                     + ", ".join(sorted(SPARSE_BASES) + [f"sparse_{b}" for b in sorted(SPARSE_BASES)]))
+                     + ", ".join(sorted(SPARSE_BASES) + [sparse_name(b) for b in sorted(SPARSE_BASES)]))
   return name
 
 
@@ -112,7 +134,7 @@ def load_thresholds(path: str = THRESHOLDS_FILE) -> dict:
 def threshold(base: str) -> float:
   entry = load_thresholds().get(base)
   if entry is None:
-    raise ValueError(f"no calibrated threshold for sparse_{base} in {THRESHOLDS_FILE}; "
+    raise ValueError(f"no calibrated threshold for {sparse_name(base)} in {THRESHOLDS_FILE}; "
                      f"run: mqes-jax calibrate-sparse --task {base} --write")
   return float(entry["threshold"])
 
@@ -164,12 +186,10 @@ def _sparse_class():
   return _CLASS
 
 
-def make_sparse(base: str, threshold_value: float | None = None):
-  """The sparse version of the Brax task ``base`` with the shipped threshold (or the one given)."""
-  from mqes_jax.envs.tasks import brax_env
-
+def make_sparse(base_env, base: str, threshold_value: float | None = None):
+  """``base_env`` (the task ``base``'s environment) with the shipped threshold (or the one given)."""
   thr = threshold(base) if threshold_value is None else threshold_value
-  return SparseReward(brax_env(base), base, thr)
+  return SparseReward(base_env, base, thr)
 
 
 def reward_variants(tasks) -> tuple[str, tuple[bool, ...]]:
@@ -179,14 +199,14 @@ def reward_variants(tasks) -> tuple[str, tuple[bool, ...]]:
   sparse wrapper keeps) rather than its reward. One batched physics call then serves both.
   Raises a ValueError naming the valid combinations otherwise."""
   tasks = tuple(tasks)
-  bases = {t.removeprefix("sparse_") for t in tasks}
+  bases = {strip_sparse(t) for t in tasks}
   base = next(iter(bases))
   if len(tasks) == 1:
     return tasks[0], (False,)
   if len(bases) != 1 or base not in QUANTITIES or len(set(tasks)) != len(tasks):
     raise ValueError(f"tasks {list(tasks)} cannot share one environment: only a task and its sparse variant can "
                      f"(e.g. ant and sparse_ant); bases with a sparse variant: {', '.join(sorted(QUANTITIES))}")
-  return f"sparse_{base}", tuple(t == base for t in tasks)
+  return sparse_name(base), tuple(t == base for t in tasks)
 
 
 _SHORT = {
@@ -196,14 +216,16 @@ _SHORT = {
 }
 
 
-def register_all(register_task) -> None:
+def register_all(register_task, task_spec) -> None:
   entries = load_thresholds()
   for base in SPARSE_BASES:
     thr = entries.get(base, {}).get("threshold")
     shown = f"{thr:.3g} (calibrated" if thr is not None else "? (not calibrated yet"
+    spec = task_spec(base)
     register_task(
-        f"sparse_{base}",
-        lambda b=base: make_sparse(b),
-        f"Sparse {base}: reward 1 on a step with {_SHORT[base]} >= {shown}; paper {PAPER_THRESHOLDS[base]}), "
-        "else 0.",
+        sparse_name(base),
+        lambda options, gym_model, b=base, build=spec.build: make_sparse(build(options, gym_model), b),
+        f"Sparse {base}: reward 1 on a step with {_SHORT[base.removeprefix('gym_')]} >= {shown}; paper "
+        f"{PAPER_THRESHOLDS[base]}), else 0.",
+        source=spec.source, backends=spec.backends,
     )

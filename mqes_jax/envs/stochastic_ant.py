@@ -38,8 +38,15 @@ _NOISE_STREAM = 0x5A7  # fold_in constant: the noise stream is independent of th
 def noise_std(pipeline_state, base_std=DEFAULTS["base_std"], scale=DEFAULTS["scale"],
               slope=DEFAULTS["slope"], x0=DEFAULTS["x0"]) -> jax.Array:
   """The documented std: ``base_std + scale * sigmoid(slope * (torso_x - x0))`` (float32 scalar)."""
-  x = pipeline_state.x.pos[0, 0]
+  x = torso_x(pipeline_state)
   return jnp.asarray(base_std + scale * jax.nn.sigmoid(slope * (x - x0)), jnp.float32)
+
+
+def torso_x(pipeline_state) -> jax.Array:
+  """The torso's x: Brax's first link, or the root joint's x of a Gymnasium task's state."""
+  if hasattr(pipeline_state, "readout"):
+    return pipeline_state.readout["qpos"][0]
+  return pipeline_state.x.pos[0, 0]
 
 
 def _key_data(key) -> jax.Array:
@@ -96,18 +103,23 @@ def _noise_class():
   return _CLASS
 
 
-def make_stochastic_ant(**noise_kwargs):
-  """Brax MJX Ant wrapped with ``HeteroscedasticObsNoise(**noise_kwargs)`` (defaults above)."""
-  from mqes_jax.envs.tasks import brax_env
+def make_stochastic_ant(ant_env=None, **noise_kwargs):
+  """``ant_env`` (default: Brax's MJX Ant) wrapped with ``HeteroscedasticObsNoise(**noise_kwargs)``."""
+  if ant_env is None:
+    from mqes_jax.envs.tasks import brax_env
 
-  return HeteroscedasticObsNoise(brax_env("ant"), **noise_kwargs)
+    ant_env = brax_env("ant")
+  return HeteroscedasticObsNoise(ant_env, **noise_kwargs)
 
 
-def register_all(register_task) -> None:
+def register_all(register_task, task_spec) -> None:
   d = DEFAULTS
-  register_task(
-      "stochastic_ant",
-      make_stochastic_ant,
-      f"Stochastic Ant: Ant with heteroscedastic Gaussian observation noise, std = {d['base_std']} + "
-      f"{d['scale']} * sigmoid({d['slope']} * (torso_x - {d['x0']})); physics and reward unchanged.",
-  )
+  for name, base in (("stochastic_ant", "ant"), ("gym_stochastic_ant", "gym_ant")):
+    spec = task_spec(base)
+    register_task(
+        name,
+        lambda options, gym_model, build=spec.build: make_stochastic_ant(build(options, gym_model)),
+        f"Stochastic {base}: heteroscedastic Gaussian observation noise, std = {d['base_std']} + "
+        f"{d['scale']} * sigmoid({d['slope']} * (torso_x - {d['x0']})); physics and reward unchanged.",
+        source=spec.source, backends=spec.backends,
+    )

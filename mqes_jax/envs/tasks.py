@@ -15,6 +15,7 @@ from typing import Callable, NamedTuple
 
 import jax
 
+from mqes_jax.envs.physics import PhysicsOptions, check_backend
 from mqes_jax.envs.time_limit import make_episode_fns
 
 DEFAULT_EPISODE_LENGTH = 100  # the paper's maximum episode length (Table 1)
@@ -23,18 +24,32 @@ DEFAULT_EPISODE_LENGTH = 100  # the paper's maximum episode length (Table 1)
 @dataclasses.dataclass(frozen=True)
 class TaskSpec:
   name: str
-  build: Callable[[], object]
-  """Returns the Brax environment (already wrapped for variants)."""
+  build: Callable[[PhysicsOptions, str], object]
+  """``build(physics_options, gym_model)`` returns the environment (already wrapped for variants)."""
   description: str
-  mjx: bool = True
-  """Whether the environment steps an MJX model (``env.unwrapped.sys``) whose solver can be set."""
+  source: str = "Brax"
+  """Where the task's definition comes from: Brax, Gymnasium, or JAX (a test task)."""
+  backends: tuple[str, ...] = ("mjx",)
+  """Physics backends that can step it, the default first (empty: no physics engine)."""
+
+  @property
+  def mjx(self) -> bool:
+    """Whether the task steps a MuJoCo model whose solver settings apply."""
+    return bool(self.backends)
 
 
 _TASKS: dict[str, TaskSpec] = {}
 
 
-def register_task(name: str, build: Callable[[], object], description: str, mjx: bool = True) -> None:
-  _TASKS[name] = TaskSpec(name=name, build=build, description=description, mjx=mjx)
+def register_task(name: str, build: Callable, description: str, source: str = "Brax",
+                  backends: tuple[str, ...] = ("mjx",)) -> None:
+  """Registers ``build(physics_options, gym_model) -> env`` under ``name``."""
+  _TASKS[name] = TaskSpec(name=name, build=build, description=description, source=source, backends=backends)
+
+
+def task_spec(name: str) -> TaskSpec:
+  check_task_name(name)
+  return _TASKS[name]
 
 
 def task_names() -> list[str]:
@@ -52,11 +67,27 @@ def check_task_name(name: str) -> None:
 
 
 def check_physics_task(name: str) -> None:
-  """Raises a ValueError unless the task steps an MJX model (the solver settings apply to it)."""
+  """Raises a ValueError unless the task steps a MuJoCo model (the solver settings apply to it)."""
   check_task_name(name)
   if not _TASKS[name].mjx:
-    raise ValueError(f"task {name!r} has no MJX model, so physics_iterations and physics_ls_iterations do not "
+    raise ValueError(f"task {name!r} has no MuJoCo model, so physics_iterations and physics_ls_iterations do not "
                      f"apply; tasks with one: {', '.join(n for n in task_names() if _TASKS[n].mjx)}")
+
+
+def task_backend(name: str, physics: str | None) -> str | None:
+  """The backend that steps ``name`` (``physics``, or the task's default when None), checked;
+  None for a task without physics. Raises a ValueError naming the task's backends."""
+  spec = task_spec(name)
+  if physics is None:
+    return spec.backends[0] if spec.backends else None
+  check_backend(physics)
+  if physics not in spec.backends:
+    hint = {"Brax": f"; the Gymnasium version of this task runs on both (gym_{name.removeprefix('sparse_')})"
+            if name.startswith(("sparse_", "stochastic_")) or f"gym_{name}" in _TASKS else "",
+            "Gymnasium": " (its model uses MuJoCo's PGS solver, which MJX does not implement)"}.get(spec.source, "")
+    raise ValueError(f"task {name!r} cannot run on physics={physics!r}; its backends: "
+                     f"{', '.join(spec.backends) or 'none (no physics engine)'}{hint}")
+  return physics
 
 
 # jaxlib 0.10.2's batched CPU LAPACK kernels (the Cholesky factorisations of MJX's solver and mass
@@ -69,14 +100,15 @@ def check_physics_task(name: str) -> None:
 CPU_MAX_PHYSICS_BATCH = 50
 
 
-def physics_group_size(name: str, envs_per_member: int, backend: str | None = None) -> int | None:
+def physics_group_size(name: str, envs_per_member: int, backend: str | None = None,
+                       physics: str | None = None) -> int | None:
   """Members whose environments one batched physics call may step (None: all of them).
 
-  A cap only on a CPU and for an MJX task (``CPU_MAX_PHYSICS_BATCH``); GPUs solve without LAPACK's
-  thread pool, and point_mass has no MJX model."""
-  check_task_name(name)
+  A cap only on a CPU and for a task on MJX (``CPU_MAX_PHYSICS_BATCH``); GPUs solve without LAPACK's
+  thread pool, the mujoco backend steps every simulation in one host call, and point_mass has no
+  physics."""
   backend = backend or jax.default_backend()
-  if backend != "cpu" or not _TASKS[name].mjx:
+  if backend != "cpu" or task_backend(name, physics) != "mjx":
     return None
   return max(1, CPU_MAX_PHYSICS_BATCH // max(1, envs_per_member))
 
@@ -151,14 +183,22 @@ class Task(NamedTuple):
 
 
 def make_task(name: str, episode_length: int = DEFAULT_EPISODE_LENGTH, physics_iterations: int | None = None,
-              physics_ls_iterations: int | None = None) -> Task:
-  """The task by name; ``physics_*`` override its MJX solver settings (None: the task's own)."""
-  check_task_name(name)
+              physics_ls_iterations: int | None = None, physics: str | None = None,
+              physics_threads: int | None = None, gym_model: str = "v5") -> Task:
+  """The task by name on ``physics`` (None: its default backend); ``physics_*`` override its
+  model's solver settings (None: the task's own)."""
+  backend = task_backend(name, physics)
   if (physics_iterations, physics_ls_iterations) != (None, None):
     check_physics_task(name)
-  place_mjx_on_local_device()
+  if backend == "mjx":
+    place_mjx_on_local_device()
+  options = PhysicsOptions(backend=backend or "mjx", iterations=physics_iterations,
+                           ls_iterations=physics_ls_iterations, threads=physics_threads)
+  spec = _TASKS[name]
   with quiet_brax_import():
-    env = set_solver(_TASKS[name].build(), physics_iterations, physics_ls_iterations)
+    env = spec.build(options, gym_model)
+    if spec.source == "Brax":  # Gymnasium tasks take the solver settings through their backend
+      env = set_solver(env, physics_iterations, physics_ls_iterations)
   reset, step, step_to, advance = make_episode_fns(env, episode_length)
   # Shapes by abstract evaluation: Brax's eager ``env.observation_size`` runs a real reset
   # (tens of seconds on CPU for MJX); ``eval_shape`` traces without compiling.
@@ -191,7 +231,7 @@ _STANDARD = {
     "reacher": "Reacher (MJX): 2-dim arm reaching a target; small task.",
 }
 for _name, _desc in _STANDARD.items():
-  register_task(_name, lambda _n=_name: brax_env(_n), _desc)
+  register_task(_name, lambda options, gym_model, _n=_name: brax_env(_n), _desc)
 
 
 def _point_mass():
@@ -200,8 +240,8 @@ def _point_mass():
   return PointMass()
 
 
-register_task("point_mass", _point_mass, "Pure-JAX 2-D reaching (no physics engine); compiles in seconds, for tests.",
-              mjx=False)
+register_task("point_mass", lambda options, gym_model: _point_mass(),
+              "Pure-JAX 2-D reaching (no physics engine); compiles in seconds, for tests.", source="JAX", backends=())
 
 
 def _sparse_point_mass():
@@ -210,13 +250,26 @@ def _sparse_point_mass():
   return sparse.SparseReward(_point_mass(), "point_mass", -sparse.POINT_MASS_RADIUS)
 
 
-register_task("sparse_point_mass", _sparse_point_mass,
-              "point_mass with reward 1 on a step within 0.2 of the goal, else 0 (for tests).", mjx=False)
+register_task("sparse_point_mass", lambda options, gym_model: _sparse_point_mass(),
+              "point_mass with reward 1 on a step within 0.2 of the goal, else 0 (for tests).", source="JAX",
+              backends=())
 
 
-# -- Task variants (issue 4): sparse rewards (Sec. 5.3) and Stochastic Ant (Sec. 5.4.1). ----------
-# Their modules import Brax only when a task is built, so registering them here stays cheap.
+# Gymnasium's MuJoCo v5 tasks, on both physics backends (the Humanoids' PGS solver: mujoco only).
+def _register_gym_tasks() -> None:
+  from mqes_jax.envs import gym_tasks
+
+  for spec in gym_tasks.SPECS.values():
+    backends = ("mujoco",) if spec.name in gym_tasks.PGS_TASKS else ("mujoco", "mjx")
+    register_task(spec.name, lambda options, gym_model, _n=spec.name: gym_tasks.make_gym_env(_n, options, gym_model),
+                  spec.description, source="Gymnasium", backends=backends)
+
+
+_register_gym_tasks()
+
+# Task variants: sparse rewards (Sec. 5.3) and Stochastic Ant (Sec. 5.4.1), of the Brax and the
+# Gymnasium tasks. Their modules import Brax only when a task is built, so registering stays cheap.
 from mqes_jax.envs import sparse as _sparse, stochastic_ant as _stochastic_ant  # noqa: E402
 
-_sparse.register_all(register_task)
-_stochastic_ant.register_all(register_task)
+_sparse.register_all(register_task, task_spec)
+_stochastic_ant.register_all(register_task, task_spec)

@@ -1,0 +1,107 @@
+"""Physics backends: what steps a Gymnasium task's MuJoCo model inside the compiled loop.
+
+A backend turns a model into two pure, vmappable functions of one simulation:
+
+* ``reset(qpos_offset, qvel_offset) -> (state, readout)``: the model's initial pose plus the
+  offsets (the task's reset noise), then ``mj_forward``, as Gymnasium's ``set_state`` does;
+* ``step(state, ctrl) -> (state, readout, unstable)``: ``frame_skip`` calls of ``mj_step`` with
+  ``ctrl`` held, as Gymnasium's ``do_simulation`` does.
+
+``readout`` holds the MjData fields the task reads (``Readout``), taken after the call as
+Gymnasium reads them. The loop, the buffer and the algorithms never see which backend runs.
+
+Backends (``PHYSICS_BACKENDS``):
+
+* ``mjx``: MuJoCo XLA, float32, traced into the program like any JAX function.
+* ``mujoco``: MuJoCo C in float64 on the host's cores (``mujoco.batch``), called through
+  ``jax.pure_callback``; one call steps every simulation of the batch.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+PHYSICS_BACKENDS = ("mjx", "mujoco")
+
+# MjData fields computed only by mj_rnePostConstraint, which Gymnasium calls after every step.
+POST_CONSTRAINT_FIELDS = frozenset({"cfrc_ext", "cfrc_int", "cacc"})
+
+
+@struct.dataclass
+class Readout:
+  """MjData fields after a call: ``hi`` is each field in float32, ``lo`` the float64 remainder.
+
+  ``hi + lo`` carries a float64 value to about 48 bits, so that a difference of two nearby
+  positions (a velocity over one control step) keeps float32 precision relative to the difference,
+  as Gymnasium's float64 arithmetic does. The MJX backend is float32 throughout: its ``lo`` is 0."""
+
+  hi: dict
+  lo: dict
+
+  def __getitem__(self, name: str) -> jax.Array:
+    return self.hi[name]
+
+
+def displacement(before: Readout, after: Readout, name: str) -> jax.Array:
+  """``after[name] - before[name]`` from the float64 values, rounded once to float32."""
+  return (after.hi[name] - before.hi[name]) + (after.lo[name] - before.lo[name])
+
+
+class PhysicsOptions(NamedTuple):
+  """How to step a task's model: the backend and its settings."""
+
+  backend: str = "mujoco"
+  iterations: int | None = None
+  """Constraint solver iterations (None: the model's own)."""
+  ls_iterations: int | None = None
+  """Solver line-search iterations (None: the model's own)."""
+  threads: int | None = None
+  """Host threads of the ``mujoco`` backend (None: all cores)."""
+
+
+def check_backend(backend: str) -> None:
+  if backend not in PHYSICS_BACKENDS:
+    raise ValueError(f"unknown physics backend {backend!r}; valid: {', '.join(PHYSICS_BACKENDS)}")
+
+
+def make_physics(model, readouts: tuple[str, ...], frame_skip: int, options: PhysicsOptions) -> Any:
+  """The backend ``options.backend`` for ``model`` (an ``mujoco.MjModel``, not modified)."""
+  check_backend(options.backend)
+  model = _with_solver(model, options.iterations, options.ls_iterations)
+  if options.backend == "mjx":
+    from mqes_jax.envs.physics.mjx_backend import MjxPhysics
+
+    return MjxPhysics(model, readouts, frame_skip)
+  from mqes_jax.envs.physics.mujoco_backend import MujocoPhysics
+
+  return MujocoPhysics(model, readouts, frame_skip, options.threads)
+
+
+def _with_solver(model, iterations, ls_iterations):
+  import copy
+
+  if iterations is None and ls_iterations is None:
+    return model
+  model = copy.copy(model)
+  if iterations is not None:
+    model.opt.iterations = iterations
+  if ls_iterations is not None:
+    model.opt.ls_iterations = ls_iterations
+  return model
+
+
+def field_shapes(model, names) -> dict[str, tuple[int, ...]]:
+  """Per-simulation shapes of MjData fields."""
+  import mujoco
+
+  data = mujoco.MjData(model)
+  return {n: tuple(getattr(data, n).shape) for n in names}
+
+
+def zeros_readout(shapes: dict) -> Readout:
+  hi = {n: jnp.zeros(s, jnp.float32) for n, s in shapes.items()}
+  return Readout(hi=hi, lo=dict(hi))

@@ -1,0 +1,181 @@
+"""MuJoCo C on the host's cores, called from inside the compiled loop (``physics = "mujoco"``).
+
+Each simulation's whole physics state is its ``mjSTATE_INTEGRATION`` row (time, qpos, qvel, act,
+warm start, controls, ...), carried in the loop's state bit for bit as float64, viewed as uint32
+words (the program itself stays float32). A call of ``step`` loads every row of the batch into a
+``mujoco.batch.Batch``, steps them on a persistent thread pool, and returns the new rows and the
+fields the task reads. Everything is a pure function of its inputs, so checkpoints, resume,
+``vmap`` over members and ``mqes_action`` work as with any JAX environment, and a rollout equals
+Gymnasium's own environment's.
+
+Under ``vmap`` the callback receives the whole batch (``vmap_method="broadcast_all"``): one host
+call per loop iteration steps every member's environments.
+
+Gymnasium calls ``mj_rnePostConstraint`` after every ``mj_step`` (Ant and the Humanoids read
+``cfrc_ext``). ``Batch.step`` does not, and computing it from a sensor would use the kinematics of
+the step's first Runge-Kutta stage rather than the ones ``mj_step`` leaves. So for such tasks the
+batch keeps one MjData per simulation (``persistent=True``), and each is copied out after the
+step and passed to ``mj_rnePostConstraint``, exactly as Gymnasium does. After a reset the fields
+are zero, as Gymnasium's are (``mj_resetData`` clears them and ``mj_forward`` does not set them).
+
+A simulation that MuJoCo flags as unstable (bad qpos, qvel or qacc, or an error) is reported in
+``unstable``; the task ends its episode, and the loop resets it.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import mujoco.batch
+import numpy as np
+
+from mqes_jax.envs.physics import POST_CONSTRAINT_FIELDS, Readout, field_shapes
+
+_INTEGRATION = mujoco.mjtState.mjSTATE_INTEGRATION
+_INSTABILITY_WARNINGS = [int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoco.mjtWarning.mjWARN_BADQVEL),
+                         int(mujoco.mjtWarning.mjWARN_BADQACC)]
+
+
+def _split64(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  hi = x.astype(np.float32)
+  return hi, (x - hi.astype(np.float64)).astype(np.float32)
+
+
+class _HostBatches:
+  """The host side: one ``mujoco.batch.Batch`` per batch size and kind (reset or step), made on
+  first use and kept, so that its thread pool persists between calls."""
+
+  def __init__(self, model, readouts, frame_skip, threads):
+    self.model = model
+    self.readouts = readouts
+    self.frame_skip = frame_skip
+    self.threads = threads or 0
+    self.post_constraint = [n for n in readouts if n in POST_CONSTRAINT_FIELDS]
+    self.shapes = field_shapes(model, readouts)
+    self._batches: dict = {}
+    self._datas: list = []
+    self._lock = threading.Lock()  # a Batch must not be called from two threads at once
+
+  def _batch(self, n: int, persistent: bool):
+    key = (n, persistent)
+    if key not in self._batches:
+      batch = mujoco.batch.Batch(self.model, nsim=n, nthread=self.threads, persistent=persistent)
+      for name in self.readouts:  # a derived field is copied out only by calls after it is bound
+        if name not in self.post_constraint:
+          batch.bind(name)
+      self._batches[key] = batch
+    return self._batches[key]
+
+  def _read(self, batch, n, post):
+    his, los = [], []
+    for name in self.readouts:
+      if name in self.post_constraint:
+        x = post[name] if post is not None else np.zeros((n,) + self.shapes[name])
+      else:
+        x = np.asarray(batch.bind(name))
+      hi, lo = _split64(np.asarray(x, np.float64).reshape(n, -1))
+      his.append(hi)
+      los.append(lo)
+    return np.concatenate(his, axis=1), np.concatenate(los, axis=1)
+
+  def reset(self, qpos_offset, qvel_offset):
+    lead = qpos_offset.shape[:-1]
+    qpos_offset = np.asarray(qpos_offset, np.float64).reshape(-1, self.model.nq)
+    qvel_offset = np.asarray(qvel_offset, np.float64).reshape(-1, self.model.nv)
+    n = qpos_offset.shape[0]
+    with self._lock:
+      batch = self._batch(n, persistent=False)
+      batch.reset(stage=mujoco.mjtStage.mjSTAGE_NONE)
+      batch.bind("qpos")[:] = self.model.qpos0 + qpos_offset
+      batch.bind("qvel")[:] = qvel_offset  # Gymnasium's init_qvel is zero
+      batch.forward()
+      rows = np.array(batch.state)
+      hi, lo = self._read(batch, n, None)
+    words = rows.view(np.uint32)
+    return (words.reshape(lead + words.shape[1:]), hi.reshape(lead + hi.shape[1:]),
+            lo.reshape(lead + lo.shape[1:]))
+
+  def step(self, words, ctrl):
+    lead = words.shape[:-1]
+    rows = np.ascontiguousarray(words.reshape(-1, words.shape[-1])).view(np.float64)
+    ctrl = np.asarray(ctrl, np.float64).reshape(-1, self.model.nu)
+    n = rows.shape[0]
+    with self._lock:
+      batch = self._batch(n, persistent=bool(self.post_constraint))
+      batch.state[:] = rows
+      batch.bind("ctrl")[:] = ctrl
+      warnings_before = batch.warning[:, _INSTABILITY_WARNINGS, 1].copy()
+      unstable = np.zeros(n, bool)
+      try:
+        batch.step(nstep=self.frame_skip)
+      except mujoco.batch.SimulationError as e:
+        unstable[np.asarray(e.ids, int)] = True
+      unstable |= np.any(batch.warning[:, _INSTABILITY_WARNINGS, 1] > warnings_before, axis=1)
+      post = self._post_constraint(batch, n) if self.post_constraint else None
+      rows = np.array(batch.state)
+      hi, lo = self._read(batch, n, post)
+    words = rows.view(np.uint32)
+    return (words.reshape(lead + words.shape[1:]), hi.reshape(lead + hi.shape[1:]),
+            lo.reshape(lead + lo.shape[1:]), unstable.reshape(lead).astype(np.float32))
+
+  def _post_constraint(self, batch, n):
+    while len(self._datas) < n:
+      self._datas.append(mujoco.MjData(self.model))
+    out = {name: np.empty((n,) + self.shapes[name]) for name in self.post_constraint}
+    for i in range(n):
+      data = batch.get_data(i, self._datas[i])
+      mujoco.mj_rnePostConstraint(self.model, data)
+      for name in self.post_constraint:
+        out[name][i] = getattr(data, name)
+    return out
+
+
+class MujocoPhysics:
+  """``reset`` and ``step`` of one simulation, pure and vmappable, stepped by MuJoCo C on the host."""
+
+  backend = "mujoco"
+
+  def __init__(self, model, readouts: tuple[str, ...], frame_skip: int, threads: int | None = None):
+    self.model = model
+    self.readouts = tuple(readouts)
+    self.frame_skip = frame_skip
+    self.host = _HostBatches(model, self.readouts, frame_skip, threads)
+    self.shapes = self.host.shapes
+    self.sizes = [int(np.prod(self.shapes[n])) for n in self.readouts]
+    self.words = 2 * mujoco.mj_stateSize(model, _INTEGRATION)
+
+  def _unpack(self, hi, lo) -> Readout:
+    offsets = np.cumsum([0] + self.sizes)
+    take = lambda x: {n: x[..., offsets[i]:offsets[i + 1]].reshape(x.shape[:-1] + self.shapes[n])
+                      for i, n in enumerate(self.readouts)}
+    return Readout(hi=take(hi), lo=take(lo))
+
+  def reset(self, qpos_offset, qvel_offset):
+    k = sum(self.sizes)
+    shapes = (jax.ShapeDtypeStruct((self.words,), jnp.uint32), jax.ShapeDtypeStruct((k,), jnp.float32),
+              jax.ShapeDtypeStruct((k,), jnp.float32))
+    words, hi, lo = jax.pure_callback(self.host.reset, shapes, jnp.asarray(qpos_offset, jnp.float32),
+                                      jnp.asarray(qvel_offset, jnp.float32), vmap_method="broadcast_all")
+    return words, self._unpack(hi, lo)
+
+  def step(self, words, ctrl):
+    k = sum(self.sizes)
+    shapes = (jax.ShapeDtypeStruct((self.words,), jnp.uint32), jax.ShapeDtypeStruct((k,), jnp.float32),
+              jax.ShapeDtypeStruct((k,), jnp.float32), jax.ShapeDtypeStruct((), jnp.float32))
+    words, hi, lo, unstable = jax.pure_callback(self.host.step, shapes, words, jnp.asarray(ctrl, jnp.float32),
+                                                vmap_method="broadcast_all")
+    return words, self._unpack(hi, lo), unstable
+
+  def qpos_qvel(self, words) -> tuple[np.ndarray, np.ndarray]:
+    """Host helper (tests, rendering): float64 qpos and qvel of the state ``words``."""
+    rows = np.asarray(words).reshape(-1, self.words).view(np.float64)
+    qpos = np.empty((rows.shape[0], self.model.nq))
+    qvel = np.empty((rows.shape[0], self.model.nv))
+    data = mujoco.MjData(self.model)
+    for i, row in enumerate(rows):
+      mujoco.mj_setState(self.model, data, row, _INTEGRATION)
+      qpos[i], qvel[i] = data.qpos, data.qvel
+    return qpos, qvel
