@@ -1,0 +1,137 @@
+"""Gymnasium's v5 tasks on both physics backends: Gymnasium's own environments are the oracle."""
+
+import dataclasses
+
+import gymnasium as gym
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mqes_jax.config import TrainConfig
+from mqes_jax.envs import make_task, task_backend
+from mqes_jax.envs.gym_tasks import SPECS
+from mqes_jax.runner import train_run
+
+ORACLE_STEPS = 250
+EPISODE = 100  # the paper's time limit, as in training
+
+
+def _gym_state(task, state):
+  """qpos and qvel (float64) of a backend state, to set Gymnasium's environment to."""
+  physics = state.env_state.pipeline_state.physics
+  if task.env.physics.backend == "mujoco":
+    qpos, qvel = task.env.physics.qpos_qvel(physics)
+    return qpos[0], qvel[0]
+  return np.asarray(physics.qpos, np.float64), np.asarray(physics.qvel, np.float64)
+
+
+def _rollout_against_gymnasium(name, physics, steps, seed=0):
+  """Steps our task and Gymnasium's environment with the same actions, resetting Gymnasium to our
+  fresh initial state at every episode start; returns per-step (ours, theirs) records."""
+  task = make_task(name, EPISODE, physics=physics, physics_threads=1)
+  oracle = gym.make(SPECS[name].gym_id).unwrapped
+  reset, step = jax.jit(task.reset), jax.jit(task.step)
+  rng = np.random.default_rng(seed)
+  key = jax.random.key(seed)
+
+  def start(state):
+    oracle.reset(seed=seed)  # clears the warm start, time and controls, as a fresh episode does
+    oracle.set_state(*_gym_state(task, state))
+    return oracle._get_obs()
+
+  key, k = jax.random.split(key)
+  state = reset(k)
+  records = [dict(kind="reset", ours=np.asarray(state.obs), theirs=start(state))]
+  for _ in range(steps):
+    action = rng.uniform(-1, 1, task.action_size).astype(np.float32)
+    key, k = jax.random.split(key)
+    next_state, transition, info = step(state, jnp.asarray(action), k)
+    obs, reward, terminated, _, _ = oracle.step(np.asarray(task.env.ctrl(jnp.asarray(action)), np.float64))
+    records.append(dict(kind="step", ours=np.asarray(transition.next_obs), theirs=obs,
+                        reward=(float(transition.reward), reward),
+                        terminated=(bool(transition.terminated), bool(terminated)),
+                        done=bool(info.done)))
+    state = next_state
+    if info.done:
+      records.append(dict(kind="reset", ours=np.asarray(state.obs), theirs=start(state)))
+  return records
+
+
+@pytest.mark.parametrize("name", sorted(SPECS))
+def test_mujoco_backend_equals_gymnasium_v5(name):
+  records = _rollout_against_gymnasium(name, "mujoco", ORACLE_STEPS)
+  for i, r in enumerate(records):
+    # Observations: Gymnasium's float64 values rounded to float32, bit for bit.
+    np.testing.assert_array_equal(r["ours"], np.float32(r["theirs"]), err_msg=f"{name} record {i} ({r['kind']})")
+    if r["kind"] == "step":
+      ours, theirs = r["reward"]
+      # Rewards: Gymnasium's float64 arithmetic vs ours in float32 on float64 readouts.
+      assert abs(ours - theirs) <= 1e-6 * max(1.0, abs(theirs)), (name, i, ours, theirs)
+      assert r["terminated"][0] == r["terminated"][1], (name, i, r["terminated"])
+  resets = sum(r["kind"] == "reset" for r in records)
+  assert resets >= 3, f"{name}: the rollout must cross episode ends ({resets - 1} ended)"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["gym_hopper", "gym_halfcheetah"])
+def test_mjx_backend_agrees_with_mujoco_over_the_first_steps(name):
+  """MJX (float32) and MuJoCo C (float64) from the same initial state and actions agree to 1e-3
+  over the first 10 steps. Later, and from the first contacts on Ant, they part: the step of each
+  task where they do is measured by benchmarks/physics_agreement.py."""
+  first = 10
+  ours = {b: make_task(name, EPISODE, physics=b, physics_threads=1) for b in ("mujoco", "mjx")}
+  rng = np.random.default_rng(1)
+  actions = jnp.asarray(rng.uniform(-1, 1, (first, ours["mjx"].action_size)).astype(np.float32))
+  observations = {}
+  for b, task in ours.items():
+    state = jax.jit(task.reset)(jax.random.key(3))
+
+    def body(s, a, task=task):
+      s = task.env.step(s, a)
+      return s, s.obs
+
+    _, obs = jax.jit(lambda s, task=task, body=body: jax.lax.scan(body, s, actions))(state.env_state)
+    observations[b] = np.asarray(obs)
+  np.testing.assert_allclose(observations["mjx"], observations["mujoco"], rtol=1e-3, atol=1e-3)
+
+
+def test_bad_backend_pairings_are_refused_before_compiling():
+  with pytest.raises(ValueError, match=r"cannot run on physics='mujoco'.*gym_hopper"):
+    TrainConfig(task="hopper", physics="mujoco").validate()
+  with pytest.raises(ValueError, match=r"PGS solver"):
+    TrainConfig(task="gym_humanoid", physics="mjx").validate()
+  with pytest.raises(ValueError, match=r"unknown physics backend 'warp'; valid: mjx, mujoco"):
+    TrainConfig(task="gym_hopper", physics="warp").validate()
+  with pytest.raises(ValueError, match=r"physics_threads"):
+    TrainConfig(task="gym_hopper", physics_threads=0).validate()
+  assert task_backend("gym_hopper", None) == "mujoco" and task_backend("hopper", None) == "mjx"
+
+
+SMALL = TrainConfig(task="gym_hopper", algo="mqes_g", steps=600, warmup_steps=200, hidden_sizes=(16, 16),
+                    batch_size=32, epochs_per_chunk=2, seeds=2, seed=3, eval_episodes=2)
+
+
+@pytest.fixture(scope="module")
+def mujoco_run(tmp_path_factory):
+  out = tmp_path_factory.mktemp("gym_hopper_full")
+  return out, train_run(SMALL, out, progress=False)
+
+
+def test_resume_on_the_mujoco_backend_equals_uninterrupted_bit_exact(mujoco_run, tmp_path):
+  full_dir, _ = mujoco_run
+  first = train_run(SMALL, tmp_path, progress=False, max_chunks=1, checkpoint_every_s=0)
+  assert first["summary"] is None
+  train_run(SMALL, tmp_path, progress=False)
+  assert (tmp_path / "metrics.csv").read_text() == (full_dir / "metrics.csv").read_text()
+
+
+def test_member_of_a_vmapped_mujoco_run_equals_its_single_run(mujoco_run, tmp_path):
+  _, full = mujoco_run
+  single = train_run(dataclasses.replace(SMALL, seeds=1, seed=4), tmp_path, progress=False)
+  vm = [r for r in full["rows"] if r["seed"] == 4]
+  assert len(vm) == len(single["rows"]) == SMALL.num_epochs
+  for a, b in zip(vm, single["rows"]):
+    for k in ("eval_return", "critic_loss", "train_return"):
+      np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-5, err_msg=f"{k} at epoch {a['epoch']}")
+    assert a["physics_unstable"] == b["physics_unstable"] == 0
