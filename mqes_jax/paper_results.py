@@ -48,8 +48,11 @@ PAPER_TASKS = tuple(TABLE3)
 
 
 def base_task(task: str) -> str:
-  """``"hopper [physics_ls_iterations=4]"`` (a run with changed physics, as the report names it) -> ``"hopper"``."""
-  return task.split(" [", 1)[0]
+  """``"hopper [physics_ls_iterations=4]"`` (a run with changed physics, as the report names it) -> ``"hopper"``;
+  Gymnasium's version of a task, ``"gym_sparse_hopper [physics=mujoco]"``, -> ``"sparse_hopper"`` (the paper's
+  tasks are gym's)."""
+  name = task.split(" [", 1)[0]
+  return name[len("gym_"):] if name.startswith("gym_") else name
 
 
 def paper_value(task: str, algo: str) -> tuple[float, float] | None:

@@ -471,7 +471,12 @@ def _task_of(flat: dict) -> str:
   """The task a run reports under: its task name, plus the physics and protocol settings it changed,
   e.g. ``"hopper [physics_ls_iterations=4]"`` or ``"hopper [num_envs=4]"`` (compared with the paper's
   hopper row, named so in every table)."""
-  changed = [f"{k}={_value_text(flat[k])}" for k in PHYSICS_FIELDS if flat.get(k) not in (None, "", "None")]
+  changed = []
+  if flat["task"].startswith("gym_"):  # Gymnasium's tasks run on two backends, never pooled
+    changed.append(f"physics={_value_text(flat.get('physics') or 'mujoco')}")
+    if flat.get("gym_model") not in (None, "", "None", "v5"):
+      changed.append(f"gym_model={_value_text(flat['gym_model'])}")
+  changed += [f"{k}={_value_text(flat[k])}" for k in PHYSICS_FIELDS if flat.get(k) not in (None, "", "None")]
   changed += [f"{k}={_value_text(flat[k])}" for k, paper in PROTOCOL_FIELDS.items()
               if flat.get(k) not in (None, "", "None") and _value_text(flat[k]) != _value_text(paper)]
   return flat["task"] + (f" [{', '.join(changed)}]" if changed else "")

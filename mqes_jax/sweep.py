@@ -47,6 +47,7 @@ from typing import Any
 from mqes_jax.algorithms import check_algo_name
 from mqes_jax.config import TrainConfig, config_from_flat
 from mqes_jax.envs import check_task_name
+from mqes_jax.envs.sparse import strip_sparse
 
 HELP = "run a sweep of tasks x algorithms x seeds (x grid) from a TOML file; rerun to resume"
 
@@ -139,7 +140,7 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
     # share_programs: a task and its sparse variant (same base) with the same settings share a program
     if not share:
       return task
-    base = task.removeprefix("sparse_")
+    base = strip_sparse(task)
     return base, dataclasses.replace(task_config(task, algos), task=base)
 
   task_groups: dict[Any, list[str]] = {}
