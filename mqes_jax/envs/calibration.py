@@ -75,7 +75,7 @@ def _progress_as_reward(env, base: str):
 
 @functools.lru_cache(maxsize=None)
 def make_sampler(task: str, episodes: int, policies: int = DEFAULT_POLICIES, episode_length: int = 100,
-                 quantile: float = QUANTILE):
+                 quantile: float = QUANTILE, physics: str | None = None):
   """Returns jitted ``sample(key) -> (samples[episodes * episode_length], quantile_value)``."""
   from mqes_jax.envs.tasks import make_task
   from mqes_jax.envs.time_limit import make_episode_fns
@@ -85,7 +85,7 @@ def make_sampler(task: str, episodes: int, policies: int = DEFAULT_POLICIES, epi
   if episodes < 1 or policies < 1 or episodes % policies:
     raise ValueError(f"episodes ({episodes}) must be a positive multiple of policies ({policies})")
   per_policy = episodes // policies
-  dense = make_task(base, episode_length)
+  dense = make_task(base, episode_length, physics=physics)
   env = _progress_as_reward(dense.env, base)
   reset, step = make_episode_fns(env, episode_length)[:2]
   nets = make_networks(dense.obs_size, dense.action_size, HIDDEN_SIZES, 1)
@@ -123,12 +123,15 @@ def default_episodes(task: str) -> int:
 
 
 def calibrate(task: str, episodes: int | None = None, seed: int = 0, policies: int = DEFAULT_POLICIES,
-              episode_length: int = 100, return_samples: bool = False) -> dict:
+              episode_length: int = 100, return_samples: bool = False, physics: str | None = None) -> dict:
   """Runs the calibration; returns its record (and the samples under ``"samples"`` if asked)."""
+  from mqes_jax.envs.tasks import task_backend
+
   base = sparse.base_name(task)
+  physics = task_backend(base, physics)
   episodes = default_episodes(base) if episodes is None else episodes
   t0 = time.perf_counter()
-  sample = make_sampler(base, episodes, policies, episode_length)
+  sample = make_sampler(base, episodes, policies, episode_length, physics=physics)
   samples, value = jax.device_get(sample(jax.random.key(seed)))
   seconds = time.perf_counter() - t0
   samples = np.asarray(samples)
@@ -147,7 +150,8 @@ def calibrate(task: str, episodes: int | None = None, seed: int = 0, policies: i
       "sample_mean": float(samples.mean()),
       "sample_max": float(samples.max()),
       "command": (f"mqes-jax calibrate-sparse --task {base} --episodes {episodes} --policies {policies} "
-                  f"--seed {seed}"),
+                  f"--seed {seed}" + (f" --physics {physics}" if base.startswith("gym_") else "")),
+      "physics": physics,
       "date": datetime.date.today().isoformat(),
       "backend": jax.default_backend(),
       "jax": jax.__version__,
@@ -183,6 +187,8 @@ def add_arguments(parser) -> None:
   parser.add_argument("--policies", type=int, default=DEFAULT_POLICIES,
                       help=f"fresh policy initialisations the episodes are split over (default {DEFAULT_POLICIES})")
   parser.add_argument("--seed", type=int, default=0, help="seed of the sampling key (default 0)")
+  parser.add_argument("--physics", default=None,
+                      help="physics backend (mjx or mujoco; default: the task's own, mujoco for gym_* tasks)")
   parser.add_argument("--write", action="store_true",
                       help=f"record the result in {os.path.relpath(sparse.THRESHOLDS_FILE)}")
 
@@ -190,7 +196,7 @@ def add_arguments(parser) -> None:
 def run(ns) -> int:
   try:
     base = sparse.base_name(ns.task)
-    record = calibrate(base, ns.episodes, ns.seed, ns.policies)
+    record = calibrate(base, ns.episodes, ns.seed, ns.policies, physics=ns.physics)
   except ValueError as e:
     print(f"mqes-jax calibrate-sparse: error: {e}", file=sys.stderr)
     return 2
