@@ -24,6 +24,7 @@ A simulation that MuJoCo flags as unstable (bad qpos, qvel or qacc, or an error)
 
 from __future__ import annotations
 
+import concurrent.futures
 import threading
 
 import jax
@@ -57,6 +58,7 @@ class _HostBatches:
     self.shapes = field_shapes(model, readouts)
     self._batches: dict = {}
     self._datas: list = []
+    self._pool = None
     self._lock = threading.Lock()  # a Batch must not be called from two threads at once
 
   def _batch(self, n: int, persistent: bool):
@@ -125,11 +127,21 @@ class _HostBatches:
     while len(self._datas) < n:
       self._datas.append(mujoco.MjData(self.model))
     out = {name: np.empty((n,) + self.shapes[name]) for name in self.post_constraint}
-    for i in range(n):
-      data = batch.get_data(i, self._datas[i])
-      mujoco.mj_rnePostConstraint(self.model, data)
-      for name in self.post_constraint:
-        out[name][i] = getattr(data, name)
+
+    def run(ids):
+      for i in ids:
+        data = batch.get_data(i, self._datas[i])
+        mujoco.mj_rnePostConstraint(self.model, data)
+        for name in self.post_constraint:
+          out[name][i] = getattr(data, name)
+
+    workers = min(batch.nthread, n // 8)  # MuJoCo's calls release the GIL; small batches stay serial
+    if workers > 1:
+      if self._pool is None or self._pool._max_workers < workers:
+        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=workers)
+      list(self._pool.map(run, np.array_split(np.arange(n), workers)))
+    else:
+      run(range(n))
     return out
 
 
