@@ -135,3 +135,22 @@ def test_member_of_a_vmapped_mujoco_run_equals_its_single_run(mujoco_run, tmp_pa
     for k in ("eval_return", "critic_loss", "train_return"):
       np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-5, err_msg=f"{k} at epoch {a['epoch']}")
     assert a["physics_unstable"] == b["physics_unstable"] == 0
+
+
+def test_an_unstable_simulation_ends_its_episode_with_finite_values():
+  task = make_task("gym_hopper", EPISODE, physics="mujoco", physics_threads=1)
+  env = task.env
+  fresh = jax.jit(task.reset)(jax.random.key(0))
+  # A state MuJoCo refuses: velocities far past its instability bound (mjWARN_BADQVEL). The state
+  # row is time, qpos, qvel, ...
+  row = np.asarray(fresh.env_state.pipeline_state.physics).view(np.float64).copy()
+  row[1 + env.model.nq:1 + env.model.nq + env.model.nv] = 1e12
+  state = fresh.replace(env_state=fresh.env_state.replace(
+      pipeline_state=fresh.env_state.pipeline_state.replace(physics=jnp.asarray(row.view(np.uint32)))))
+  next_state, transition, info = jax.jit(task.step)(state, jnp.zeros(task.action_size), jax.random.key(1))
+  assert float(info.done) == 1.0
+  assert float(transition.reward) == 0.0
+  assert np.all(np.isfinite(np.asarray(transition.next_obs)))
+  assert float(next_state.env_state.metrics["physics_unstable"]) == 0.0  # a fresh episode follows
+  stepped = jax.jit(env.step)(state.env_state, jnp.zeros(task.action_size))
+  assert float(stepped.metrics["physics_unstable"]) == 1.0
