@@ -126,6 +126,7 @@ def test_resume_on_the_mujoco_backend_equals_uninterrupted_bit_exact(mujoco_run,
   assert (tmp_path / "metrics.csv").read_text() == (full_dir / "metrics.csv").read_text()
 
 
+@pytest.mark.slow
 def test_member_of_a_vmapped_mujoco_run_equals_its_single_run(mujoco_run, tmp_path):
   _, full = mujoco_run
   single = train_run(dataclasses.replace(SMALL, seeds=1, seed=4), tmp_path, progress=False)
