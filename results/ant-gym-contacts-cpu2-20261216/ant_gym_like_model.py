@@ -1,9 +1,9 @@
 """Does Ant plateau near 80 because of Brax's Ant model? Our trainer on an Ant closer to gym's Ant-v2.
 
-  python -m benchmarks.ant_gym_like_model random [EPISODES STEPS]   (C MuJoCo, a minute)
-  python -m benchmarks.ant_gym_like_model train ARGS...            (``mqes-jax train`` ARGS; adds the tasks below)
-  python -m benchmarks.ant_gym_like_model compare PATH/TO/gym/envs/mujoco/assets/ant.xml   (gym's own file)
-  python -m benchmarks.ant_gym_like_model random-file PATH/TO/ant.xml [EPISODES STEPS]   (that file as it
+  python results/ant-gym-contacts-cpu2-20261216/ant_gym_like_model.py random [EPISODES STEPS]   (C MuJoCo, a minute)
+  python results/ant-gym-contacts-cpu2-20261216/ant_gym_like_model.py train ARGS...            (``mqes-jax train`` ARGS; adds the tasks below)
+  python results/ant-gym-contacts-cpu2-20261216/ant_gym_like_model.py compare PATH/TO/gym/envs/mujoco/assets/ant.xml   (gym's own file)
+  python results/ant-gym-contacts-cpu2-20261216/ant_gym_like_model.py random-file PATH/TO/ant.xml [EPISODES STEPS]   (that file as it
       is, reset as gym resets, under whatever MuJoCo is installed; needs only mujoco and numpy)
 
 The paper's Ant-v2 (gym, mujoco-py) and Brax's MJX Ant (our ``ant``) share the body, the gears,
@@ -19,7 +19,7 @@ gym's settings (our edit, not gym's file) and registered as two tasks:
 Everything else is our ``ant``: Brax's ``Ant`` environment (reward, observation, reset at z=0.55
 with its noise, 5 substeps of 0.01 s) and Brax's MJX solver settings for it (Newton, 1 iteration,
 4 line-search steps). ``random`` steps each model in C MuJoCo under uniform random actions and
-reports how untrained episodes end (compare ``benchmarks/ant_early_termination.py`` for MJX), also
+reports how untrained episodes end (compare ``results/ant-sac-num-envs-1-cpu2-20261215/ant_early_termination.py`` for MJX), also
 with gym's solver iterations (MuJoCo's default, 100) and gym's initial pose.
 """
 from __future__ import annotations
@@ -72,9 +72,9 @@ def register():
   from mqes_jax.envs import tasks
 
   tasks.register_task("ant_gym_contacts", lambda: make_env(True, False),
-                      "Ant with gym's contacts (every geom, margin 0.01), Euler (benchmarks/ant_gym_like_model.py)")
+                      "Ant with gym's contacts (every geom, margin 0.01), Euler (results/ant-gym-contacts-cpu2-20261216/ant_gym_like_model.py)")
   tasks.register_task("ant_gym_contacts_rk4", lambda: make_env(True, True),
-                      "Ant with gym's contacts and RK4 (benchmarks/ant_gym_like_model.py)")
+                      "Ant with gym's contacts and RK4 (results/ant-gym-contacts-cpu2-20261216/ant_gym_like_model.py)")
 
 
 def random_episodes(gym_contacts: bool, rk4: bool, episodes: int, steps: int, seed: int = 0,

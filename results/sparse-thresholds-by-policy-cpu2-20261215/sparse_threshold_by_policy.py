@@ -1,6 +1,6 @@
 """Where a sparse threshold's tail comes from: per untrained policy and per episode step.
 
-  python benchmarks/sparse_threshold_by_policy.py [TASK]    (default humanoidstandup)
+  python results/sparse-thresholds-by-policy-cpu2-20261215/sparse_threshold_by_policy.py [TASK]    (default humanoidstandup)
 
 Re-runs the recorded calibration (its episodes, policies and seed, from sparse_thresholds.json) and
 splits the sample at the threshold it finds by policy and by step of the episode.

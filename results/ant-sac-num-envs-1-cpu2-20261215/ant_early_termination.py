@@ -1,6 +1,6 @@
 """Why untrained Ant episodes end early: which of the healthy-z bounds they cross, and when.
 
-  python benchmarks/ant_early_termination.py [ITERATIONS LS_ITERATIONS]
+  python results/ant-sac-num-envs-1-cpu2-20261215/ant_early_termination.py [ITERATIONS LS_ITERATIONS]
 
 Steps Brax's MJX Ant (our ``ant`` task's model; optionally with other solver settings) under
 uniform random actions in [-1, 1], 64 episodes of up to 100 steps (the paper's time limit), and

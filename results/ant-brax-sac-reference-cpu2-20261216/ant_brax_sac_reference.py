@@ -1,6 +1,6 @@
 """Does Brax's own SAC learn to run on our Ant? An outside reference for the Ant plateau.
 
-  python -m benchmarks.ant_brax_sac_reference OUT_CSV [STEPS] [SEED]     (repo root)
+  PYTHONPATH=. python results/ant-brax-sac-reference-cpu2-20261216/ant_brax_sac_reference.py OUT_CSV [STEPS] [SEED]     (repo root)
 
 Our SAC (and DSAC, MQES) on ``ant`` (Brax's MJX Ant, 100-step episodes) levels off near 80 per
 episode within 250k steps (``results/README.md``), where the paper's gym Ant-v2 scores are

@@ -1,6 +1,6 @@
 """Does Ant learn to run once a high torso no longer ends the episode? A diagnostic, not a paper task.
 
-  python benchmarks/ant_z_bound_check.py [mqes-jax train flags...]
+  python results/ant-sac-num-envs-1-cpu2-20261215/ant_z_bound_check.py [mqes-jax train flags...]
 
 Registers, for this process only, ``ant_no_upper_z``: our ``ant`` (Brax's MJX Ant) with its healthy
 range's upper bound raised from 1.0 to 100 (episodes still end when the torso drops below 0.2), then
