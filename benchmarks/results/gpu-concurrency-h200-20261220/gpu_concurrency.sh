@@ -3,7 +3,7 @@
 # NVIDIA's multi-process service (MPS). Seen on an H200 (2026-12-14): six training processes took
 # turns on the card; this measures whether MPS lets their small kernels run side by side.
 #
-#   bash benchmarks/gpu_concurrency.sh [TASK] [BATCH] ["N N ..."]   (defaults: hopper 55 "1 2 4")
+#   bash benchmarks/results/gpu-concurrency-h200-20261220/gpu_concurrency.sh [TASK] [BATCH] ["N N ..."]   (defaults: hopper 55 "1 2 4")
 #
 # Each copy reports its own ms per batched step (a jitted scan of the task's step); the timed windows
 # are long (--min-time 8) so that the copies' windows overlap. Writes $OUT/concurrency.txt.

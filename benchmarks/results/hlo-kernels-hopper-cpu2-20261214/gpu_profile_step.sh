@@ -3,7 +3,7 @@
 # batch size under Nsight Systems (kernel names, counts and times, if `nsys` is on the image), plus
 # XLA's optimized HLO of the compiled step for reading here (kernels per loop body).
 #
-#   bash benchmarks/gpu_profile_step.sh [TASK] [BATCH] [EXTRA BENCH FLAGS...]   (defaults: hopper 55)
+#   bash benchmarks/results/hlo-kernels-hopper-cpu2-20261214/gpu_profile_step.sh [TASK] [BATCH] [EXTRA BENCH FLAGS...]   (defaults: hopper 55)
 #
 # Writes $OUT/profile-TASK.txt (nsys's kernel summary, or why there is none) and $OUT/hlo-TASK.tgz.
 set -u

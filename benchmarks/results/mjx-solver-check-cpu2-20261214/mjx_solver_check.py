@@ -1,6 +1,6 @@
 """Do other MJX solver settings change a task's physics? Rollouts compared with the task's own.
 
-    python -m benchmarks.mjx_solver_check --tasks hopper,walker2d --settings ls=20,ls=10,ls=6,it=1:ls=4
+    python benchmarks/results/mjx-solver-check-cpu2-20261214/mjx_solver_check.py --tasks hopper,walker2d --settings ls=20,ls=10,ls=6,it=1:ls=4
 
 For each task, ``--envs`` environments from their own reset keys take the same uniform random actions
 for ``--steps`` steps (vmapped, as in training), once with the task's own solver settings and once per
@@ -52,7 +52,7 @@ def rollouts(task_name: str, steps: int, envs: int, **solver):
 
 
 def main(argv=None) -> int:
-  parser = argparse.ArgumentParser(prog="python -m benchmarks.mjx_solver_check", description=__doc__.split("\n")[0])
+  parser = argparse.ArgumentParser(prog="python benchmarks/results/mjx-solver-check-cpu2-20261214/mjx_solver_check.py", description=__doc__.split("\n")[0])
   parser.add_argument("--tasks", default="hopper,walker2d,halfcheetah")
   parser.add_argument("--settings", default="ls=20,ls=10,ls=6,it=1:ls=4")
   parser.add_argument("--steps", type=int, default=100)
@@ -95,7 +95,7 @@ def main(argv=None) -> int:
     stem.parent.mkdir(parents=True, exist_ok=True)
     import jax
 
-    meta = {"command": "python -m benchmarks.mjx_solver_check " + " ".join(sys.argv[1:] if argv is None else argv),
+    meta = {"command": "python benchmarks/results/mjx-solver-check-cpu2-20261214/mjx_solver_check.py " + " ".join(sys.argv[1:] if argv is None else argv),
             "date": _dt.datetime.now().astimezone().isoformat(timespec="seconds"), "backend": jax.default_backend(),
             "steps": ns.steps, "envs": ns.envs, "actions": "uniform random in [-1, 1], the same for every setting"}
     stem.with_suffix(".json").write_text(json.dumps({**meta, "rows": rows}, indent=1) + "\n")

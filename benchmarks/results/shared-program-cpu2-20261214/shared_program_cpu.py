@@ -1,6 +1,6 @@
 """Algorithms as members of one program (chosen by a traced index) against runs of their own, on
 ant, 1 seed each, 1000 steps (300 warm-up), evaluation every epoch. Prints compile and run times.
-Run from the repository root: ``JAX_COMPILATION_CACHE_DIR= python benchmarks/shared_program_cpu.py [NAME ...]``
+Run from the repository root: ``JAX_COMPILATION_CACHE_DIR= python benchmarks/results/shared-program-cpu2-20261214/shared_program_cpu.py [NAME ...]``
 (NAMES: merged3 = dsac+mqes_g+mqes_q, merged4 = sac+dsac+mqes_g+mqes_q, mqes_g, sac; sparse4 =
 merged4 on sparse_ant; paired4 = merged4 on ant and sparse_ant as one program, 8 members; default all).
 """
