@@ -6,12 +6,11 @@
   --target /tmp/site .whl/*.whl || return 1
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=$PWD/.jax_cache_device  # git-ignored: kept by a warm device between calls
-# Programs compiled in earlier device sessions (experiments/gpu_table3.sh returns the cache as
+# Programs compiled on earlier machines (experiments/gpu_table3.sh returns the cache as
 # $OUT/jax_cache.tgz; unpacked here into .jax_cache_carry/, git-ignored, and named in carry): a fresh
 # machine starts with them, so a program compiled before for the same card, jax, driver and checkout
-# path (/work/main on the device in every session seen; on this CPU, 2026-12-20, a copy of the cache
-# at another path missed) loads instead of compiling (about 80 s a Table 3 program). Entries that do
-# not match are never read.
+# path (a copy of the cache at another path misses) loads instead of compiling (about 80 s a Table 3
+# program). Entries that do not match are never read.
 if [ -d .jax_cache_carry ]; then mkdir -p .jax_cache_device && cp -rn .jax_cache_carry/. .jax_cache_device/; fi
 python3 -c "import jax, brax, mujoco; print('jax', jax.__version__, jax.devices(), 'brax', brax.__version__, 'mujoco', mujoco.__version__)" 2>&1 | grep -v -i warp
 

@@ -3,7 +3,7 @@
   PYTHONPATH=. python results/ant-brax-sac-reference-cpu2-20261216/ant_brax_sac_reference.py OUT_CSV [STEPS] [SEED]     (repo root)
 
 Our SAC (and DSAC, MQES) on ``ant`` (Brax's MJX Ant, 100-step episodes) levels off near 80 per
-episode within 250k steps (``results/README.md``), where the paper's gym Ant-v2 scores are
+episode within 250k steps (``results/table3/README.md``), where the paper's gym Ant-v2 scores are
 276-508. This trains ``brax.training.agents.sac`` (Brax's implementation, none of our code but the
 environment's name) on the same environment, with the paper's settings where Brax has them (the
 benchmark's Brax anchor's, ``benchmarks.bench.brax_sac_settings``), 10,000 warm-up steps (Brax
@@ -17,8 +17,7 @@ import functools
 import sys
 import time
 
-from benchmarks import brax_compat
-from benchmarks.bench import BRAX_SAC_HIDDEN_SIZES, brax_sac_settings
+from benchmarks.bench import BRAX_SAC_HIDDEN_SIZES, brax_sac_settings, install_brax_shim
 from mqes_jax.atomic_files import atomic_write_text
 from mqes_jax.envs.tasks import brax_env, quiet_brax_import
 
@@ -32,7 +31,7 @@ def main(argv: list[str]) -> int:
   seed = int(argv[2]) if len(argv) > 2 else 0
   if steps < 20_000:
     raise ValueError(f"STEPS must be at least 20000 (10,000 of warm-up and some learning), got {steps}")
-  brax_compat.install()  # Brax 0.14.2's trainer calls jax.device_put_replicated, gone from JAX
+  install_brax_shim()  # Brax 0.14.2's trainer calls jax.device_put_replicated, gone from JAX
   with quiet_brax_import():
     from brax.training.agents.sac import networks as sac_networks
     from brax.training.agents.sac import train as sac_train
