@@ -15,17 +15,16 @@
 #        numbers in about half the sequential steps; add e.g. "--set physics_iterations=1" here),
 #        CHECKPOINT_S (120; each run also stops itself, checkpointed, 15 s before the deadline after
 #        its last chunk that fits), MPS (1: start NVIDIA's multi-process service first, so the
-#        processes' small kernels can run at once instead of taking turns: seen on an H200 on
-#        2026-12-20 for the environment step (benchmarks/results/gpu-concurrency-h200-20261220/) and
-#        for two Table 3 programs (results/README.md, speed); if the service does not start or a jax
-#        process cannot use the card under it, the call runs without it),
+#        processes' small kernels can run at once instead of taking turns (on an H200 for the
+#        environment step, benchmarks/results/gpu-concurrency-h200-20261220/, and for two Table 3
+#        programs, results/table3/README.md); if the service does not start or a jax process cannot
+#        use the card under it, the call runs without it),
 #        PACK_S (60: the archive below is rewritten this often, so a call cut at the device's limit
 #        still returns what had finished), SWEEP_FILE (experiments/table3.toml)
 #
-# Results are those of `mqes-jax sweep`. Seen on an H100 and an H200 (2026-12-14): an MJX step at a
-# few environments is a long chain of small kernels; several processes take turns on the card
-# (nvidia-smi at 100%), so N processes each run about N times slower than one alone
-# (results/README.md). Runs write under .table3_work/ (git-ignored: checkpoints hold the replay
+# Results are those of `mqes-jax sweep`. An MJX step at a few environments is a long chain of small
+# kernels; without MPS several processes take turns on the card (nvidia-smi at 100%), so N
+# processes each run about N times slower than one alone (results/gpu-attempts/README.md). Runs write under .table3_work/ (git-ignored: checkpoints hold the replay
 # buffer, far too big to return). A warm device keeps that folder between calls, so a call made
 # within its idle window resumes the cells from their last checkpoint; a fresh machine starts them
 # again. The small files (config.json, metrics.csv, summary.json, the sweep's report) and each
@@ -51,8 +50,8 @@ if [ "${MPS:-0}" = 1 ]; then
 fi
 max_back=15000000  # bytes: the device returns files of 16 MiB at most
 pack() {  # the small files as one archive, replaced atomically (a cut call returns the last whole one)
-  # Results at any size (the ant pair's metrics.csv, 40 members x 500 epochs, is over 4 MB and was
-  # lost to a size cap on 2026-12-15; it compresses about 2.5x); only logs are capped.
+  # Results at any size (the ant pair's metrics.csv, 40 members x 500 epochs, is over 4 MB; it
+  # compresses about 2.5x); only logs are capped.
   (cd "$work" && find . \( \( -name metrics.csv -o -name config.json \
     -o -name summary.json -o -path './report/*' \) -type f -print0 \) -o \( -path './logs/*' -type f \
     -size -4M -print0 \) | tar czf "$OUT/table3.tgz.part" --null -T - \
@@ -68,8 +67,7 @@ rm -f "$work/.runs_done"
   done ) &
 packer_pid=$!
 # A warm machine keeps checkpoints of unfinished cells only until it is given back: name them, so
-# a call for other tasks does not leave one behind unawares (on 2026-12-15 a sparse halfcheetah run
-# stopped at 87.5k of 125k steps was left so, and lost with the machine).
+# a call for other tasks does not leave one behind unawares.
 note_unfinished() {
   for ck in "$work"/*/*/checkpoints; do
     [ -d "$ck" ] || continue; run=${ck%/checkpoints}
@@ -96,11 +94,10 @@ wait "${pids[@]}"  # the sweeps only: a bare `wait` would also wait for the nvid
 kill $util_pid 2>/dev/null  # (already gone if nvidia-smi could not run)
 [ "${MPS:-0}" = 1 ] && mps_stop
 echo "total wall_s=$(( $(date +%s) - start ))" | tee -a "$logs/walls.txt"
-# Said at the end too (and packed): on 2026-12-19 a log's "cells done 1/1" (since reworded: "cells
-# finished 0/1") was read as a finished cell, and the next call of the warm chain went to another task.
+# Said at the end too (and packed), so a cell stopped at the deadline is not taken for finished.
 note_unfinished "still unfinished after this call, checkpointed"
 touch "$work/.runs_done"; wait "$packer_pid"
-# The compilation cache, for later sessions' fresh machines (benchmarks/device_setup.sh); entries are
+# The compilation cache, for later fresh machines (benchmarks/device_setup.sh); entries are
 # zstd-compressed already.
 if (cd "$JAX_COMPILATION_CACHE_DIR" && tar czf "$OUT/jax_cache.tgz.part" .) \
     && [ "$(stat -c %s "$OUT/jax_cache.tgz.part")" -lt "$max_back" ]; then

@@ -28,7 +28,7 @@ File format (TOML)::
     share_programs = true       # optional: per task, all algorithms run as members of one program,
                                 # in OUT/<task>/sac+dsac+mqes_g+mqes_q: one compile instead of four,
                                 # and on a GPU one batched physics call per step for all of them
-                                # (see the README's measurements). A task and its sparse variant
+                                # (benchmarks/results/shared-program-cpu2-20261214/). A task and its sparse variant
                                 # with the same settings also share it (OUT/ant+sparse_ant/...):
                                 # they step the same model, so one physics call serves both.
 """

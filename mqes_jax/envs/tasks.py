@@ -62,10 +62,10 @@ def check_physics_task(name: str) -> None:
 # jaxlib 0.10.2's batched CPU LAPACK kernels (the Cholesky factorisations of MJX's solver and mass
 # matrix) split a large batch over XLA's intra-op thread pool and block a pool thread until it is
 # done; when as many such calls run at once as the pool has threads, nothing is left to do the
-# work, and the program hangs (all threads parked in jax::ParallelBatchMap, 0% CPU, forever). Seen
-# on a 2-core CPU: a 20-member sparse_humanoidstandup program (batch 220) hung on every one of 3
-# tries (2026-12-15), and so did ~1000-environment calibration batches; batches of <= 100 never
-# did. So on a CPU, MJX physics is stepped at most this many environments per batched call.
+# work, and the program hangs (all threads parked in jax::ParallelBatchMap, 0% CPU, forever). On a
+# 2-core CPU batches of 220-1000 hung and batches of <= 100 never did
+# (benchmarks/results/cpu-lapack-hang-20261215/). So on a CPU, MJX physics is stepped at most this
+# many environments per batched call.
 CPU_MAX_PHYSICS_BATCH = 50
 
 
@@ -214,7 +214,7 @@ register_task("sparse_point_mass", _sparse_point_mass,
               "point_mass with reward 1 on a step within 0.2 of the goal, else 0 (for tests).", mjx=False)
 
 
-# -- Task variants (issue 4): sparse rewards (Sec. 5.3) and Stochastic Ant (Sec. 5.4.1). ----------
+# -- Task variants: sparse rewards (Sec. 5.3) and Stochastic Ant (Sec. 5.4.1). -------------------
 # Their modules import Brax only when a task is built, so registering them here stays cheap.
 from mqes_jax.envs import sparse as _sparse, stochastic_ant as _stochastic_ant  # noqa: E402
 
