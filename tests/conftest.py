@@ -3,17 +3,13 @@ import re
 
 # Tests run on the CPU; several tests simulate 4 host devices (sharding tests) and all share the
 # persistent compilation cache so that reruns skip XLA compiles. Tests spend most of their time in
-# XLA compiles, and LLVM's lowest optimisation level shortens those: on this project's 2-core CPU
-# on 2026-12-17, from a cold cache, two compile-bound tests of test_exploring_algorithms took 113 s
-# instead of 174 s, and the whole suite 962-1,061 s instead of 1,131-1,285 s (runs that learn for
-# long, like the point_mass thresholds, got slower; on 2026-12-18 a clean-clone CI replica took
-# 1,275 s with it: the machine's speed varies by as much). It also changes rounding, so processes
-# that tests start must get the same flags (`subprocess_env`).
+# XLA compiles, which LLVM's lowest optimisation level shortens. It also changes
+# rounding, so processes that tests start must get the same flags (`subprocess_env`).
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=4 --xla_backend_optimization_level=0")
 
-import jax  # noqa: E402
-import pytest  # noqa: E402
+import jax
+import pytest
 
 _cache = os.environ.get("MQES_JAX_TEST_CACHE", os.path.join(os.path.dirname(__file__), "..", ".jax_cache"))
 jax.config.update("jax_compilation_cache_dir", os.path.abspath(_cache))

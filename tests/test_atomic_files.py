@@ -16,11 +16,10 @@ def test_write_replaces_whole_file_and_leaves_nothing_else(tmp_path):
 def test_write_that_fails_keeps_the_old_file(tmp_path):
   target = tmp_path / "curve.png"
   target.write_bytes(b"old")
-  with pytest.raises(RuntimeError):
-    with atomic_path(target) as tmp:
-      assert tmp.parent == tmp_path and tmp.name.startswith(".curve.tmp") and tmp.suffix == ".png"
-      tmp.write_bytes(b"half")
-      raise RuntimeError("killed mid-write")
+  with pytest.raises(RuntimeError), atomic_path(target) as tmp:
+    assert tmp.parent == tmp_path and tmp.name.startswith(".curve.tmp") and tmp.suffix == ".png"
+    tmp.write_bytes(b"half")
+    raise RuntimeError("killed mid-write")
   assert target.read_bytes() == b"old"
   assert [p.name for p in tmp_path.iterdir()] == ["curve.png"]
 

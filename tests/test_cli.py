@@ -5,14 +5,17 @@ import json
 import subprocess
 import sys
 
+import pytest
 
+
+@pytest.mark.slow
 def test_train_on_mjx_task_writes_results(tmp_path, subprocess_env):
   out = tmp_path / "run"
   env = subprocess_env()
   cmd = [sys.executable, "-m", "mqes_jax.cli", "train", "--task", "inverted_pendulum", "--algo", "dsac",
          "--seeds", "2", "--steps", "300", "--warmup-steps", "100", "--hidden-sizes", "32,32",
          "--batch-size", "32", "--num-quantiles", "5", "--out", str(out), "--no-progress"]
-  done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+  done = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=600, env=env)
   assert done.returncode == 0, done.stderr[-3000:]
   lines = done.stdout.strip().splitlines()
   assert len(lines) == 1, done.stdout  # stdout is exactly the JSON summary line

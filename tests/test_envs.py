@@ -37,6 +37,7 @@ def test_truncation_is_not_termination_and_keeps_true_next_obs(pendulum):
     assert float(inf.done) == 0.0 and float(tr.terminated) == 0.0
 
 
+@pytest.mark.slow
 def test_termination_is_terminal(pendulum):
   task = make_task("inverted_pendulum", episode_length=1000)
   out = _rollout(task, [1.0] * 60, jax.random.key(1))
@@ -71,6 +72,7 @@ def test_unknown_task_names_valid_ones():
     make_task("antt")
 
 
+@pytest.mark.slow
 def test_physics_solver_override_reaches_the_stepped_model():
   # sparse_hopper: a wrapper around Brax's hopper, whose MJX model keeps the XML's 4 solver
   # iterations and MuJoCo's 50 line-search steps.

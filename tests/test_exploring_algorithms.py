@@ -43,6 +43,7 @@ def test_short_runs_have_finite_losses_and_log_diagnostics(runs, algo):
     np.testing.assert_allclose(shift, ratio, rtol=1e-3)
 
 
+@pytest.mark.slow
 def test_mqes_with_zero_exploration_ratio_is_exactly_dsac(tmp_path):
   cfg = dataclasses.replace(BASE, steps=300, seeds=1)
   dsac = train_run(dataclasses.replace(cfg, algo="dsac"), tmp_path / "dsac", progress=False)["rows"]
@@ -119,6 +120,7 @@ def _assert_members_follow_own_runs(merged, runs, algos, keys):
         np.testing.assert_allclose([r[k] for r in a], [r[k] for r in b], rtol=1e-4, atol=1e-4, err_msg=(algo, k))
 
 
+@pytest.mark.slow
 def test_algorithms_as_members_of_one_program_match_their_own_runs(runs, tmp_path):
   # dsac, mqes_g and mqes_q train the same critics: one program runs them as members (a grid over
   # "algo"); each member must follow its own algorithm (to float precision: the batched program
@@ -151,6 +153,7 @@ def test_algorithms_as_members_of_one_program_match_their_own_runs(runs, tmp_pat
   assert (tmp_path / "resumed" / "metrics.csv").read_text() == (tmp_path / "merged" / "metrics.csv").read_text()
 
 
+@pytest.mark.slow
 def test_scalar_critic_algorithms_as_members_of_a_quantile_program_match_their_own_runs(runs, tmp_path):
   # oac (scalar critics, and a shift along their gradient) first, as a sweep lists sac first: the
   # program's critic is still quantile; the oac and sac members train output 0 of it (their other
@@ -188,6 +191,7 @@ def test_grid_algo_must_be_set_everywhere_or_nowhere():
     grid_members(dataclasses.replace(BASE, algo="dsac"), [{"algo": "sacc"}, {"algo": "dsac"}])
 
 
+@pytest.mark.slow
 def test_a_task_and_its_sparse_variant_as_members_of_one_program_match_their_own_runs(runs, tmp_path):
   # sparse_point_mass steps point_mass's environment and keeps its reward as metrics["dense_reward"]:
   # one program (one batched environment call per step) runs members of both tasks, each learning
@@ -239,6 +243,7 @@ def test_only_a_task_and_its_sparse_variant_share_an_environment():
     grid_members(BASE, [{"task": "point_mass"}, {"exploration_ratio": 0.4}])
 
 
+@pytest.mark.slow
 def test_members_stepped_in_groups_follow_their_own_runs(runs, tmp_path, monkeypatch):
   # On a CPU an MJX program steps its members in groups (lax.map over vmapped groups), since
   # jaxlib's batched LAPACK can hang there at large batches (tasks.physics_group_size). Forced here

@@ -10,6 +10,7 @@ Properties are checked on vmapped batches of random critics, through a few jitte
 import ast
 import functools
 import inspect
+import itertools
 import math
 import textwrap
 
@@ -184,7 +185,7 @@ def test_gradients_match_finite_differences_float64():
       _, g_q, g_s = grads(params, u)
       assert g_q.dtype == jnp.float64
 
-      def f(u):
+      def f(u, params=params):
         return np.asarray(values(params, u))
 
       h = 1e-6
@@ -595,7 +596,7 @@ def test_defaults_follow_paper_table_1_and_every_field_is_documented():
   # Float fields are traced leaves; option fields are static.
   assert len(jax.tree.leaves(s)) == 5
   body = ast.parse(textwrap.dedent(inspect.getsource(ExplorationSettings))).body[0].body
-  documented = {a.target.id for a, b in zip(body, body[1:])
+  documented = {a.target.id for a, b in itertools.pairwise(body)
                 if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr)
                 and isinstance(b.value, ast.Constant) and isinstance(b.value.value, str)}
   assert documented == {f.name for f in ExplorationSettings.__dataclass_fields__.values()}

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from mqes_jax import paper_results, report as rp
+from mqes_jax import paper_results
+from mqes_jax import report as rp
 
 K = 3  # --last-epochs used by the synthetic sweep
 STEPS_PER_EPOCH = 100
@@ -167,7 +168,7 @@ def test_bootstrap_is_stratified_and_seeded():
 
 
 def test_table_values(sweep):
-  root, result = sweep
+  _, result = sweep
   wide = read_wide(result["results_csv"])
   assert set(wide) == {"ant", "point_mass"}
   for task, label, scores in [("ant", "dsac", ANT_DSAC), ("ant", "mqes_g", ANT_MQES_G),
@@ -275,7 +276,7 @@ def test_reproducible_for_a_seed(sweep, tmp_path):
   other = rp.report(root, tmp_path / "other", last_epochs=K, bootstrap=2000, seed=1, plots=False)
   a, b = read_wide(result["results_csv"]), read_wide(other["results_csv"])
   assert a["ant"]["mqes_g:iqm"] == b["ant"]["mqes_g:iqm"]
-  assert any(a[t][c] != b[t][c] for t in a for c in a[t] if c.endswith(":iqm_lo") or c.endswith(":iqm_hi"))
+  assert any(a[t][c] != b[t][c] for t in a for c in a[t] if c.endswith((":iqm_lo", ":iqm_hi")))
 
 
 def test_labels_by_differing_fields_and_grid(tmp_path):
@@ -290,8 +291,7 @@ def test_labels_by_differing_fields_and_grid(tmp_path):
     f.write("seed,epoch,env_steps,eval_return,train_return,beta,grid\n")
     for e in range(1, 11):
       for g, beta in enumerate((0.5, 3.0)):
-        for s in range(2):
-          f.write(f"{s},{e},{e * 100},{10 * g + s + e},0,{beta},beta{beta}\n")
+        f.writelines(f"{s},{e},{e * 100},{10 * g + s + e},0,{beta},beta{beta}\n" for s in range(2))
   result = rp.report(tmp_path, last_epochs=2, bootstrap=100, plots=False)
   labels = sorted(r["label"] for r in result["cells"])
   assert labels == ["mqes_g exploration_ratio=0.4", "mqes_g exploration_ratio=0.8",
@@ -329,8 +329,7 @@ def test_hyper_columns_and_runs_without_metrics(tmp_path):
     f.write("seed,epoch,env_steps,eval_return,train_return,exploration_ratio,alpha\n")
     for e in range(1, 6):
       for ratio in (0.4, 1.2):
-        for s in range(3):
-          f.write(f"{s},{e},{e * 100},{ratio * 10 + s},0,{ratio},{0.1 * e}\n")
+        f.writelines(f"{s},{e},{e * 100},{ratio * 10 + s},0,{ratio},{0.1 * e}\n" for s in range(3))
   waiting = tmp_path / "waiting"
   waiting.mkdir()
   (waiting / "config.json").write_text(json.dumps(make_config("sparse_ant", "dsac", steps=500)))
@@ -361,8 +360,7 @@ def test_runner_grid_format(tmp_path):
     f.write("seed,epoch,env_steps,eval_return,train_return,critic_loss,exploration_ratio\n")
     for e in range(1, 11):
       for ratio in (0.4, 1.6):
-        for s in range(2):
-          f.write(f"{s},{e},{e * 100},{100 * ratio + s},0,1.0,{ratio}\n")
+        f.writelines(f"{s},{e},{e * 100},{100 * ratio + s},0,1.0,{ratio}\n" for s in range(2))
   # the plain run at the default ratio is labelled alike
   write_run(tmp_path / "ant_mqes_g", make_config("ant", "mqes_g", seeds=2), {0: 5.0, 1: 6.0})
   one = tmp_path / "ant_mqes_q_beta"
@@ -371,8 +369,7 @@ def test_runner_grid_format(tmp_path):
   with open(one / "metrics.csv", "w") as f:
     f.write("seed,epoch,env_steps,eval_return,train_return,beta\n")
     for e in range(1, 11):
-      for s in range(2):
-        f.write(f"{s},{e},{e * 100},{7 + s},0,3.0\n")
+      f.writelines(f"{s},{e},{e * 100},{7 + s},0,3.0\n" for s in range(2))
   pending = tmp_path / "pending"
   pending.mkdir()
   (pending / "config.json").write_text(json.dumps(
@@ -437,7 +434,7 @@ def test_difference_interval_and_verdicts():
 
 
 def test_orderings_section(sweep):
-  root, result = sweep
+  _, result = sweep
   md = Path(result["results_md"]).read_text()
   assert "## The paper's orderings" in md
   with open(result["orderings_csv"]) as f:

@@ -29,6 +29,7 @@ def uninterrupted(tmp_path_factory):
   return out
 
 
+@pytest.mark.slow
 def test_resume_equals_uninterrupted_bit_exact(uninterrupted, tmp_path):
   first = train_run(CFG, tmp_path, progress=False, max_chunks=1, checkpoint_every_s=0)
   assert first["summary"] is None and not (tmp_path / "summary.json").exists()
@@ -39,13 +40,14 @@ def test_resume_equals_uninterrupted_bit_exact(uninterrupted, tmp_path):
   assert third["skipped"]  # finished: nothing recomputed
 
 
+@pytest.mark.slow
 def test_sharded_over_four_devices_equals_one_device(uninterrupted, tmp_path):
   assert jax.device_count() == 4, "tests/conftest.py simulates 4 host devices"
   one = train_run(CFG, tmp_path, progress=False, devices=jax.devices()[:1])
   assert one["summary"]["devices"] == 1
   # Per-device batches of 1 seed vs one batch of 4 change matmul shapes, hence float rounding:
   # equal to float precision, not bitwise.
-  read = lambda p: list(csv.DictReader(open(p / "metrics.csv")))
+  read = lambda p: list(csv.DictReader((p / "metrics.csv").read_text().splitlines()))
   a, b = read(tmp_path), read(uninterrupted)
   assert [(r["seed"], r["epoch"]) for r in a] == [(r["seed"], r["epoch"]) for r in b]
   for k in ("eval_return", "critic_loss", "actor_loss", "train_return"):
@@ -57,6 +59,7 @@ def test_sharded_over_four_devices_equals_one_device(uninterrupted, tmp_path):
   assert json.loads((uninterrupted / "summary.json").read_text())["devices"] == 4
 
 
+@pytest.mark.slow
 def test_two_processes_with_disagreeing_clocks_train_as_one_program(uninterrupted, tmp_path, subprocess_env):
   # The multi-host path (jax.distributed) as two processes of 2 simulated devices each. A process
   # that stopped or checkpointed on its own clock while the other ran a chunk would leave both
@@ -133,6 +136,7 @@ def test_sharded_chunks_feed_back_with_zero_size_leaves():
   assert all(leaf.sharding.spec == jax.sharding.PartitionSpec("seeds") for leaf in jax.tree.leaves(states))
 
 
+@pytest.mark.slow
 def test_grid_of_traced_settings_runs_as_members(tmp_path):
   cfg = dataclasses.replace(CFG, algo="mqes_g", seeds=2, steps=300, num_quantiles=5)
   grid = [{"exploration_ratio": 0.0}, {"exploration_ratio": 0.8}]
@@ -224,6 +228,7 @@ def _sweep_cmd(path, out):
           "--checkpoint-every", "0"]
 
 
+@pytest.mark.slow
 def test_sweep_killed_midway_then_rerun_completes_every_cell_once(tmp_path, subprocess_env):
   path = tmp_path / "killme.toml"
   path.write_text(textwrap.dedent(SWEEP))
@@ -243,7 +248,7 @@ def test_sweep_killed_midway_then_rerun_completes_every_cell_once(tmp_path, subp
   # a kill can land inside an atomic write; its temporary file must not outlive the rerun
   (out / "point_mass" / "dsac" / ".metrics.csv.tmp99999999").write_text("seed,epoch\n0,")
 
-  done = subprocess.run(_sweep_cmd(path, out), env=subprocess_env(), capture_output=True, text=True, timeout=600)
+  done = subprocess.run(_sweep_cmd(path, out), check=False, env=subprocess_env(), capture_output=True, text=True, timeout=600)
   assert done.returncode == 0, done.stderr[-2000:]
   assert "point_mass/sac: already finished; skipping" in done.stderr.replace(str(out) + "/", "")
   assert "resuming" in done.stderr
@@ -272,6 +277,7 @@ def test_set_overrides_every_cell_with_typed_values(tmp_path):
     load_sweep(f, parse_settings(["betta=1.0"]))
 
 
+@pytest.mark.slow
 def test_deadline_stops_after_a_whole_chunk_checkpointed_and_resumes_bit_exact(uninterrupted, tmp_path, monkeypatch):
   # A clock that reads "far past the deadline" from its second reading on: the run must finish the
   # chunk it started, checkpoint it, and stop; resuming then completes it exactly as uninterrupted.
@@ -309,8 +315,8 @@ def test_a_cell_whose_compile_would_end_past_the_deadline_is_not_started(tmp_pat
   # 150 s: the first cell starts (no compile seen yet), the second would compile past it.
   import types
 
-  import mqes_jax.runner as runner
   import mqes_jax.report as report_module
+  from mqes_jax import runner
   from mqes_jax import sweep as sweep_module
 
   now = [0.0]
@@ -346,8 +352,8 @@ def test_a_cell_stopped_at_the_deadline_is_logged_as_not_finished(tmp_path, monk
   # must not count it finished, and its rate and time left count only the steps this call ran.
   import types
 
-  import mqes_jax.runner as runner
   import mqes_jax.report as report_module
+  from mqes_jax import runner
   from mqes_jax import sweep as sweep_module
 
   now = [0.0]

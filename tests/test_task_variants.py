@@ -1,4 +1,4 @@
-"""Task variants (issue 4): sparse rewards, their calibration, and Stochastic Ant.
+"""Task variants: sparse rewards, their calibration, and Stochastic Ant.
 
 Few compiled programs, each built once per module: a sparse-Ant episode step with a traced
 threshold, sparse Hopper's registered step, the Stochastic-Ant start and step, and one small
@@ -12,12 +12,20 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mqes_jax.envs import make_task, task_descriptions, task_names
-from mqes_jax.envs import calibration, sparse, stochastic_ant
+from mqes_jax.envs import (
+  calibration,
+  make_task,
+  sparse,
+  stochastic_ant,
+  task_descriptions,
+  task_names,
+)
 from mqes_jax.envs.time_limit import make_episode_fns
 
 SPARSE = [f"sparse_{b}" for b in sparse.SPARSE_BASES]
 VARIANTS = SPARSE + ["stochastic_ant"]
+# Building an MJX model takes seconds: the default run builds one variant, the slow run all.
+BUILT_BY_DEFAULT = {"stochastic_ant"}
 OBS_SIZES = {"ant": 27, "hopper": 11, "halfcheetah": 17, "walker2d": 17, "humanoid": 244, "humanoidstandup": 244}
 
 
@@ -46,7 +54,8 @@ def test_variants_registered_with_descriptions_and_shipped_thresholds():
     assert f"{entry['threshold']:.3g}" in descriptions[f"sparse_{base}"]
 
 
-@pytest.mark.parametrize("name", VARIANTS)
+@pytest.mark.parametrize("name", [n if n in BUILT_BY_DEFAULT else pytest.param(n, marks=pytest.mark.slow)
+                                  for n in VARIANTS])
 def test_variant_builds_with_fixed_avals(name):
   # Abstract evaluation only (no compile): sizes, and step outputs with the avals of reset's.
   task = make_task(name)
@@ -81,6 +90,7 @@ def sparse_ant_probe():
   return jax.jit(reset), step, base_env.dt
 
 
+@pytest.mark.slow
 def test_sparse_reward_is_the_indicator_of_forward_velocity(sparse_ant_probe):
   reset, step, dt = sparse_ant_probe
   shipped = sparse.threshold("ant")
@@ -119,6 +129,7 @@ def sparse_hopper():
   return task, jax.jit(task.reset), jax.jit(task.step)
 
 
+@pytest.mark.slow
 def test_registered_sparse_hopper_steps_under_jit(sparse_hopper):
   task, reset, step = sparse_hopper
   thr = sparse.threshold("hopper")
@@ -145,6 +156,7 @@ def test_registered_sparse_hopper_steps_under_jit(sparse_hopper):
 # -- calibration ---------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_calibration_is_reproducible_and_the_empirical_quantile():
   a = calibration.calibrate("sparse_ant", episodes=6, seed=7, policies=3, episode_length=20, return_samples=True)
   b = calibration.calibrate("ant", episodes=6, seed=7, policies=3, episode_length=20, return_samples=True)
@@ -212,6 +224,7 @@ def stochastic():
   return w, b, steps
 
 
+@pytest.mark.slow
 def test_stochastic_ant_reset_has_the_base_physics_and_noisy_obs(stochastic):
   w, b, _ = stochastic
   for a, c in zip(jax.tree.leaves(w.pipeline_state), jax.tree.leaves(b.pipeline_state)):
@@ -223,6 +236,7 @@ def test_stochastic_ant_reset_has_the_base_physics_and_noisy_obs(stochastic):
   np.testing.assert_allclose(noise.std(), float(np.mean(w.metrics["obs_noise_std"])), rtol=0.1)
 
 
+@pytest.mark.slow
 def test_stochastic_ant_noise_is_zero_mean_with_the_documented_state_dependent_std(stochastic):
   _, _, steps = stochastic
   region_of = np.repeat(np.arange(len(REGIONS)), PER_REGION)
@@ -254,6 +268,7 @@ def test_stochastic_ant_noise_is_zero_mean_with_the_documented_state_dependent_s
   assert raw[0] < 0.06 and 0.15 < raw[1] < 0.20 and raw[2] > 0.28, raw  # varies with the state as documented
 
 
+@pytest.mark.slow
 def test_stochastic_ant_reward_and_physics_are_the_base_ants(stochastic):
   _, _, steps = stochastic
   for state, nxt, transition, info, base_next in steps:

@@ -13,8 +13,8 @@ from mqes_jax.runner import Progress, make_chunk_fn, seed_keys, train_run
 from mqes_jax.train import make_trainer
 
 # point_mass: untrained policies score about -100 over an episode, a good one about -10.
-LEARN = dict(task="point_mass", steps=5000, warmup_steps=500, hidden_sizes=(32, 32), batch_size=128,
-             epochs_per_chunk=25)
+LEARN = {"task": "point_mass", "steps": 5000, "warmup_steps": 500, "hidden_sizes": (32, 32), "batch_size": 128,
+         "epochs_per_chunk": 25}
 LEARNING_THRESHOLD = -40.0
 
 
@@ -23,6 +23,7 @@ def _final_eval(rows, last=5):
   return float(np.mean(ev[-last:])), float(np.mean(ev[:5]))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo, num_envs", [("sac", 1), ("dsac", 1), ("sac", 4)])
 def test_learns_point_mass_past_threshold(algo, num_envs, tmp_path):
   result = train_run(TrainConfig(algo=algo, seeds=1, num_envs=num_envs, **LEARN), tmp_path, progress=False)
@@ -42,6 +43,7 @@ def vmapped_run(tmp_path_factory):
   return train_run(SMALL, tmp_path_factory.mktemp("vmapped"), progress=False)
 
 
+@pytest.mark.slow
 def test_seed_of_vmapped_run_equals_single_run(vmapped_run, tmp_path):
   single = train_run(dataclasses.replace(SMALL, seeds=1, seed=5), tmp_path, progress=False)
   vm = [r for r in vmapped_run["rows"] if r["seed"] == 5]
@@ -67,6 +69,7 @@ def test_warmup_then_one_update_per_step(vmapped_run):
   assert all(np.isfinite(r["critic_loss"]) for r in rows[warm:])
 
 
+@pytest.mark.slow
 def test_chunk_is_traced_once():
   cfg = dataclasses.replace(SMALL, seeds=2)
   trainer = make_trainer(cfg)
@@ -79,6 +82,7 @@ def test_chunk_is_traced_once():
   assert len(traces) == 1 and chunk._cache_size() == 1
 
 
+@pytest.mark.slow
 def test_pure_train_function_vmaps_over_keys():
   cfg = dataclasses.replace(SMALL, steps=300, warmup_steps=100, seeds=2)
   from mqes_jax.train import make_train
@@ -103,13 +107,14 @@ def test_pure_train_function_vmaps_over_keys():
     (["--task", "point_mass", "--physics-ls-iterations", "4"], "tasks with one: ant"),
 ])
 def test_bad_arguments_are_refused_before_compiling(argv, message, capsys, monkeypatch):
-  import mqes_jax.runner as runner
+  from mqes_jax import runner
 
   monkeypatch.setattr(runner, "train_run", lambda *a, **k: pytest.fail("compiled despite bad arguments"))
   assert cli.main(["train", *argv, "--out", "/nonexistent"]) == 2
   assert message in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_resets_of_an_epoch_are_distinct_fresh_draws():
   # Episodes of 10 steps: 10 resets per 100-step epoch. The loop draws the epoch's initial states in
   # one batched call; the k-th reset of the epoch must start from row k of that draw.
@@ -134,6 +139,7 @@ def test_resets_of_an_epoch_are_distinct_fresh_draws():
   jax.tree.map(np.testing.assert_array_equal, via_key, via_fresh)
 
 
+@pytest.mark.slow
 def test_overlapped_evaluation_equals_the_separate_loop(vmapped_run, tmp_path):
   # The same run with each epoch's evaluation stepped during the next epoch's training steps (and
   # the chunk's last one after it): same training, same evaluations, epoch for epoch.
@@ -162,6 +168,7 @@ def multi_env_run(tmp_path_factory):
                    progress=False)
 
 
+@pytest.mark.slow
 def test_num_envs_steps_each_environment_then_as_many_gradient_steps(multi_env_run):
   states = multi_env_run["states"]
   cfg = MULTI_ENV
@@ -185,6 +192,7 @@ def test_num_envs_steps_each_environment_then_as_many_gradient_steps(multi_env_r
   assert all(np.isfinite(r["critic_loss"]) for r in rows[cfg.warmup_epochs:])
 
 
+@pytest.mark.slow
 def test_num_envs_overlapped_evaluation_equals_the_separate_loop(multi_env_run, tmp_path):
   separate = train_run(MULTI_ENV, tmp_path, progress=False)
   assert len(separate["rows"]) == len(multi_env_run["rows"]) == MULTI_ENV.num_epochs * MULTI_ENV.seeds

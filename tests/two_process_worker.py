@@ -19,13 +19,13 @@ jax.distributed.initialize(coordinator_address=f"127.0.0.1:{port}", num_processe
                            initialization_timeout=120)
 assert (jax.process_count(), jax.device_count()) == (2, 4), (jax.process_count(), jax.device_count())
 
-from mqes_jax.config import TrainConfig  # noqa: E402
-from mqes_jax.runner import agreed, train_run  # noqa: E402
+from mqes_jax.config import TrainConfig
+from mqes_jax.runner import agreed, train_run
 
 assert agreed(pid == 0) and not agreed(pid == 1)  # process 0's answer, everywhere
 
 # An MJX task's model must live on this process's devices (MJX's default is process 0's device).
-from mqes_jax.envs.tasks import make_task  # noqa: E402
+from mqes_jax.envs.tasks import make_task
 
 model = make_task("inverted_pendulum").env.unwrapped.sys
 unreadable = [x.shape for x in jax.tree.leaves(model) if isinstance(x, jax.Array) and not x.is_fully_addressable]

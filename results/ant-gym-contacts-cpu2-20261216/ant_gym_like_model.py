@@ -122,7 +122,8 @@ def _random_episodes(model, init_q: np.ndarray, episodes: int, steps: int, seed:
         end, above, below = t, above + (z > HEALTHY_Z[1]), below + (z < HEALTHY_Z[0])
         break
     ends.append(end)
-  return dict(ended=int(sum(e < steps for e in ends)), median_end=float(np.median(ends)), above=above, below=below)
+  return {"ended": int(sum(e < steps for e in ends)), "median_end": float(np.median(ends)), "above": above,
+          "below": below}
 
 
 PHYSICAL_FIELDS = ("geom_contype", "geom_conaffinity", "geom_margin", "geom_size", "geom_friction", "geom_condim",
