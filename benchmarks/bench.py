@@ -1,9 +1,9 @@
 """``mqes-jax bench``: training throughput against Brax's SAC, and its components, in one run.
 
-Run from the repository root: ``mqes-jax bench`` (ant; 10-25 min on a 2-core CPU) or
-``mqes-jax bench --quick`` (point_mass, a few minutes); ``python -m benchmarks.bench`` takes the
-same flags. Writes ``bench-<machine>-<date>.json`` (everything) and ``.csv`` (one row per
-measurement) under ``--out`` and prints a short table.
+Run from the repository root: ``mqes-jax bench`` (ant) or ``mqes-jax bench --quick`` (point_mass,
+small sizes: a smoke check); ``python -m benchmarks.bench`` takes the same flags. Writes
+``bench-<machine>-<date>.json`` (everything) and ``.csv`` (one row per measurement) under
+``--out`` and prints a short table.
 
 Method:
 
