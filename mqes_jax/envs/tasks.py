@@ -93,10 +93,10 @@ def task_backend(name: str, physics: str | None) -> str | None:
 # jaxlib 0.10.2's batched CPU LAPACK kernels (the Cholesky factorisations of MJX's solver and mass
 # matrix) split a large batch over XLA's intra-op thread pool and block a pool thread until it is
 # done; when as many such calls run at once as the pool has threads, nothing is left to do the
-# work, and the program hangs (all threads parked in jax::ParallelBatchMap, 0% CPU, forever). Seen
-# on a 2-core CPU: a 20-member sparse_humanoidstandup program (batch 220) hung on every one of 3
-# tries (2026-12-15), and so did ~1000-environment calibration batches; batches of <= 100 never
-# did. So on a CPU, MJX physics is stepped at most this many environments per batched call.
+# work, and the program hangs (all threads parked in jax::ParallelBatchMap, 0% CPU, forever). On a
+# 2-core CPU batches of 220-1000 hung and batches of <= 100 never did
+# (benchmarks/results/cpu-lapack-hang-20261215/). So on a CPU, MJX physics is stepped at most this
+# many environments per batched call.
 CPU_MAX_PHYSICS_BATCH = 50
 
 
