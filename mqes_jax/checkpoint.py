@@ -56,7 +56,7 @@ def acting_params(states) -> dict[str, Any]:
 def _manager(run_dir) -> ocp.CheckpointManager:
   return ocp.CheckpointManager(
       Path(run_dir).absolute() / "checkpoints",
-      options=ocp.CheckpointManagerOptions(max_to_keep=1, create=True, cleanup_tmp_directories=True),
+      options=ocp.CheckpointManagerOptions(max_to_keep=2, create=True, cleanup_tmp_directories=True),
       item_names=("state", "params"),
   )
 

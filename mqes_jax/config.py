@@ -3,7 +3,9 @@
 ``TrainConfig`` holds static choices (sizes, task, algorithm: a change means a new compile).
 ``LearningHyperparams`` and ``ExplorationSettings``' float fields are traced: they travel inside
 the training state as arrays, so one compiled program serves a vmapped grid of them.
-Each field's docstring is its documentation and its ``--help`` text (see ``field_docs``).
+Each field's docstring is its documentation and its ``--help`` text (see ``field_docs``); its
+annotation's ``Range`` (``mqes_jax/ranges.py``) is its valid values, checked by ``validate`` before
+anything compiles and shown by ``--help``.
 """
 
 from __future__ import annotations
@@ -13,26 +15,44 @@ import dataclasses
 import functools
 import inspect
 import textwrap
-from typing import Any, Optional
+from typing import Annotated, Any, Optional
 
 from flax import struct
 
+from mqes_jax.errors import UserError
 from mqes_jax.exploration import ExplorationSettings
+from mqes_jax.ranges import BOOLEAN, check_fields, integer, named, number, positive
+
+
+def _check_task(name) -> None:
+  from mqes_jax.envs import check_task_name  # imports Brax: only when a config is checked
+
+  check_task_name(name)
+
+
+def _check_algo(name) -> None:
+  from mqes_jax.algorithms import check_algo_name
+
+  check_algo_name(name)
+
+
+TASK_NAME = named(_check_task, "a task name (`mqes-jax tasks` lists them)")
+ALGO_NAME = named(_check_algo, "an algorithm name (`mqes-jax algos` lists them)")
 
 
 @struct.dataclass
 class LearningHyperparams:
   """Traced learning hyperparameters (paper Table 1)."""
 
-  gamma: float = 0.99
+  gamma: Annotated[float, number(0, 1, low_open=True)] = 0.99
   """Discount factor."""
-  tau: float = 5e-3
+  tau: Annotated[float, number(0, 1, low_open=True)] = 5e-3
   """Target-critic Polyak smoothing, applied after every gradient step."""
-  learning_rate: float = 3e-4
+  learning_rate: Annotated[float, positive()] = 3e-4
   """Adam learning rate for actor, critics and temperature."""
-  huber_kappa: float = 1.0
+  huber_kappa: Annotated[float, positive()] = 1.0
   """Quantile Huber threshold kappa (DSAC's quantile regression loss)."""
-  initial_alpha: float = 1.0
+  initial_alpha: Annotated[float, positive()] = 1.0
   """Initial entropy temperature; tuned automatically towards the target entropy -|A|."""
 
 
@@ -46,43 +66,43 @@ class TrainConfig:
 
   # task, algo and steps default to the default job (`mqes-jax train`, a few minutes on a CPU);
   # everything else defaults to the paper's protocol (Table 1, protocol.md).
-  task: str = "hopper"
+  task: Annotated[str, TASK_NAME] = "hopper"
   """Task name (`mqes-jax tasks` lists them)."""
-  algo: str = "mqes_g"
+  algo: Annotated[str, ALGO_NAME] = "mqes_g"
   """Algorithm: sac, dsac, oac, doac, mqes_g, mqes_q."""
-  steps: int = 20_000
+  steps: Annotated[int, integer(1)] = 20_000
   """Environment steps per seed (a multiple of steps_per_epoch)."""
-  seeds: int = 1
+  seeds: Annotated[int, integer(1)] = 1
   """Number of seeds, run as one vmapped program."""
-  seed: int = 0
+  seed: Annotated[int, integer(0)] = 0
   """First seed id; seed ids are seed, seed+1, ..., each with its own key jax.random.key(id)."""
-  episode_length: int = 100
+  episode_length: Annotated[int, integer(1)] = 100
   """Time limit of an episode (paper: 100). Truncation is bootstrapped through, not terminal."""
-  steps_per_epoch: int = 100
+  steps_per_epoch: Annotated[int, integer(1)] = 100
   """Environment steps (= gradient steps) between evaluations (paper: 100); counted over all of a seed's num_envs environments."""
-  num_envs: int = 1
+  num_envs: Annotated[int, integer(1)] = 1
   """Environments each seed steps at once (paper: 1). Each loop iteration takes one step in every one of them, then num_envs gradient steps, so there is still one gradient step per environment step, but the behaviour policy changes every num_envs steps instead of every step. A deviation from the paper's protocol (`mqes-jax report` names such runs as a task of their own, e.g. `hopper [num_envs=4]`), worth it where a physics call is latency-bound (a GPU): a run takes num_envs times fewer sequential steps. steps_per_epoch must be a multiple of it."""
-  warmup_steps: Optional[int] = None
+  warmup_steps: Annotated[Optional[int], integer(0, optional=True)] = None
   """Steps collected with the untrained, unshifted policy before updates start (rounded up to whole epochs). None: min(10000, steps // 10)."""
-  batch_size: int = 256
+  batch_size: Annotated[int, integer(1)] = 256
   """Minibatch size of each gradient step."""
-  hidden_sizes: tuple[int, ...] = (256, 256)
+  hidden_sizes: Annotated[tuple[int, ...], integer(1, elements=True)] = (256, 256)
   """Hidden layer sizes of actor and critics."""
-  num_quantiles: int = 20
+  num_quantiles: Annotated[int, integer(1)] = 20
   """Quantiles N of the distributional critics (dsac, doac, mqes_*)."""
-  buffer_capacity: Optional[int] = None
+  buffer_capacity: Annotated[Optional[int], integer(1, optional=True)] = None
   """Replay capacity per seed. None: min(1e6, steps)."""
-  eval_episodes: int = 10
+  eval_episodes: Annotated[int, integer(1)] = 10
   """Deterministic evaluation episodes per evaluation."""
-  eval_every: int = 1
+  eval_every: Annotated[int, integer(1)] = 1
   """Evaluate every this many epochs."""
-  overlap_evaluation: bool = False
+  overlap_evaluation: Annotated[bool, BOOLEAN] = False
   """Step each epoch's evaluation episodes alongside the next epoch's training steps (one env call per step for both) instead of in a loop of their own: the same evaluations (same policy, same keys) and the same training, in about half the sequential steps. Worth it where a step is latency-bound (a GPU); needs episode_length <= steps_per_epoch."""
-  physics_iterations: Optional[int] = None
+  physics_iterations: Annotated[Optional[int], integer(1, optional=True)] = None
   """MJX constraint-solver iterations (the model's `opt.iterations`). None keeps the task's own: Brax sets 1 for ant and humanoid on MJX and keeps the XML's value elsewhere (4 for hopper, walker2d and halfcheetah). Fewer iterations make a GPU step much faster, and they change the physics, so report any change (`mqes-jax report` names such runs as a task of their own). Sparse variants keep the thresholds calibrated under the task's own settings."""
-  physics_ls_iterations: Optional[int] = None
+  physics_ls_iterations: Annotated[Optional[int], integer(1, optional=True)] = None
   """MJX line-search steps per solver iteration (the model's `opt.ls_iterations`). None keeps the task's own: 4 for Brax's ant and humanoid, MuJoCo's 50 elsewhere. It changes the physics, like physics_iterations."""
-  epochs_per_chunk: int = 10
+  epochs_per_chunk: Annotated[int, integer(1)] = 10
   """Epochs per compiled host call (metrics are written after each); rounded down to a divisor of the epoch count."""
   learning: LearningHyperparams = LearningHyperparams()
   """Traced learning hyperparameters."""
@@ -117,54 +137,34 @@ class TrainConfig:
     return n
 
   def validate(self) -> "TrainConfig":
-    """Checks every field; raises ValueError naming the bad value and the valid ones. No compiling."""
-    from mqes_jax.algorithms import check_algo_name
-    from mqes_jax.envs import check_task_name
-
-    check_task_name(self.task)
-    check_algo_name(self.algo)
-
-    def positive(name):
-      value = getattr(self, name)
-      if not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-
-    for name in ("steps", "seeds", "episode_length", "steps_per_epoch", "num_envs", "batch_size",
-                 "num_quantiles", "eval_episodes", "eval_every", "epochs_per_chunk"):
-      positive(name)
+    """Checks every field against its declared range, then the rules between fields; raises
+    ``UserError`` naming each bad value and the valid ones. Compiles nothing."""
+    problems = check_fields(self) + check_fields(self.learning) + check_fields(self.exploration)
+    if problems:  # the rules between fields assume each field is in range
+      raise UserError("; ".join(problems))
     if self.steps % self.steps_per_epoch:
-      raise ValueError(
+      raise UserError(
           f"steps must be a multiple of steps_per_epoch ({self.steps_per_epoch}), got {self.steps}; "
           f"e.g. {max(1, round(self.steps / self.steps_per_epoch)) * self.steps_per_epoch}")
     if self.steps_per_epoch % self.num_envs:
-      raise ValueError(
+      raise UserError(
           f"steps_per_epoch must be a multiple of num_envs ({self.num_envs}), got {self.steps_per_epoch}; "
           f"e.g. {max(1, round(self.steps_per_epoch / self.num_envs)) * self.num_envs}")
-    if not isinstance(self.overlap_evaluation, bool):
-      raise ValueError(f"overlap_evaluation must be true or false, got {self.overlap_evaluation!r}")
     if self.overlap_evaluation and self.episode_length > self.iterations_per_epoch:
-      raise ValueError(
+      raise UserError(
           f"overlap_evaluation needs episode_length <= steps_per_epoch / num_envs (an evaluation must fit in "
           f"one epoch's loop iterations), got episode_length={self.episode_length}, steps_per_epoch="
           f"{self.steps_per_epoch}, num_envs={self.num_envs}; e.g. steps_per_epoch="
           f"{self.episode_length * self.num_envs}")
-    if self.warmup_steps is not None and not 0 <= self.warmup_steps <= self.steps:
-      raise ValueError(f"warmup_steps must be in [0, steps={self.steps}], got {self.warmup_steps}")
-    for name in PHYSICS_FIELDS:
-      value = getattr(self, name)
-      if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 1):
-        raise ValueError(f"{name} must be an integer >= 1 or None (the task's own), got {value!r}")
+    if self.warmup_steps is not None and self.warmup_steps > self.steps:
+      raise UserError(f"warmup_steps must be in [0, steps={self.steps}], got {self.warmup_steps}")
     if any(getattr(self, name) is not None for name in PHYSICS_FIELDS):
       from mqes_jax.envs import check_physics_task
 
-      check_physics_task(self.task)
-    if self.buffer_capacity is not None and self.buffer_capacity < 1:
-      raise ValueError(f"buffer_capacity must be >= 1, got {self.buffer_capacity}")
-    if not self.hidden_sizes or any(h < 1 for h in self.hidden_sizes):
-      raise ValueError(f"hidden_sizes must be positive integers, got {self.hidden_sizes}")
-    if self.seed < 0:
-      raise ValueError(f"seed must be >= 0, got {self.seed}")
-    self.exploration.validate()
+      try:
+        check_physics_task(self.task)
+      except ValueError as e:
+        raise UserError(str(e)) from None
     return self
 
   def to_dict(self) -> dict[str, Any]:

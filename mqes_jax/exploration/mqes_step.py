@@ -76,14 +76,16 @@ What the formulas imply (tests/test_mqes_step.py asserts each)
 from __future__ import annotations
 
 import math
-from typing import Callable, NamedTuple, Optional
+from typing import Annotated, Callable, NamedTuple, Optional
 
 import chex
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 from jax.scipy.special import log_ndtr, logsumexp
+
+from mqes_jax.errors import UserError
+from mqes_jax.ranges import BOOLEAN, check_fields, field_ranges, integer, number, one_of, positive
 
 Array = jax.Array
 QuantileFn = Callable[[Array], Array]
@@ -106,10 +108,11 @@ DIAGNOSTIC_KEYS = ("shift_sigma_norm", "frac_negative_m", "sigma_epi", "sigma_al
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
-def _check_choice(name: str, value, valid: tuple[str, ...]) -> None:
-  if value not in valid:
-    raise ValueError(f"ExplorationSettings.{name} must be one of {', '.join(map(repr, valid))}; "
-                     f"got {value!r}")
+def _check_choice(name: str, value) -> None:
+  """An option passed to a step function directly, checked against its ExplorationSettings field."""
+  problem = field_ranges(ExplorationSettings)[name].problem(name, value)
+  if problem:
+    raise UserError(problem)
 
 
 @struct.dataclass
@@ -120,31 +123,31 @@ class ExplorationSettings:
   fields are static (a change means a new compile). Call ``validate()`` before compiling.
   """
 
-  exploration_ratio: float = 0.8
+  exploration_ratio: Annotated[float, number(0)] = 0.8
   """sqrt(2 kl_radius): Mahalanobis length of the shift, KL(pi_E||pi_T) <= kl_radius (Eqs. 12-14; Table 1: 0.8). Used by MQES and DOAC."""
-  beta: float = 1.6
+  beta: Annotated[float, number(0)] = 1.6
   """Uncertainty ratio beta in Q_UB/Q_LB = mu_Z +- beta sigma_epi (Eqs. 16, 19; Table 1: 1.6). Used by MQES and DOAC."""
-  normaliser_c: float = 0.5
+  normaliser_c: Annotated[float, positive()] = 0.5
   """Normalisation factor C in G = Phi / C (Eq. 11; Table 1: 0.5)."""
-  oac_beta_ub: float = 4.66
+  oac_beta_ub: Annotated[float, number(0)] = 4.66
   """OAC only: beta_UB in Q_UB = mean(Q1, Q2) + beta_UB |Q1 - Q2| / 2 (microsoft/oac-explore's published setting 4.66)."""
-  oac_delta: float = 23.53
+  oac_delta: Annotated[float, number(0)] = 23.53
   """OAC only: KL radius delta, shift length sqrt(2 delta) (microsoft/oac-explore's published setting 23.53)."""
-  num_samples: int = struct.field(pytree_node=False, default=10)
+  num_samples: Annotated[int, integer(1)] = struct.field(pytree_node=False, default=10)
   """K, samples of Z* in the Monte Carlo estimate of Eq. 14 (not given in the paper)."""
-  variant: str = struct.field(pytree_node=False, default="gaussian")
+  variant: Annotated[str, one_of(*VARIANTS)] = struct.field(pytree_node=False, default="gaussian")
   """Z^{pi_E}: "gaussian" = N(Q_LB, sigma_ale^2) (MQES_G, Eq. 19) or "quantile" = uniform over min_k z_ki (MQES_Q, Eq. 20)."""
-  shift_rule: str = struct.field(pytree_node=False, default="eq14")
+  shift_rule: Annotated[str, one_of(*SHIFT_RULES)] = struct.field(pytree_node=False, default="eq14")
   """"eq14": mean of per-sample normalised shifts (Eq. 14, Alg. 1 line 7) or "eq13": normalise the mean of the v_k (Eq. 13)."""
-  quantile_cdf: str = struct.field(pytree_node=False, default="smooth")
+  quantile_cdf: Annotated[str, one_of(*QUANTILE_CDFS)] = struct.field(pytree_node=False, default="smooth")
   """Quantile variant's CDF of Z^{pi_E}: "smooth" = mean_i ndtr((z - zE_i) / h) or "hard" = empirical CDF (Eq. 20; our choice)."""
-  m_form: str = struct.field(pytree_node=False, default="paper")
+  m_form: Annotated[str, one_of(*M_FORMS)] = struct.field(pytree_node=False, default="paper")
   """"paper": m_i = log(G / sqrt(2 pi Sigma_ii)) + 1 (Eq. 13) or "one": m = 1, OAC's direction (Sec. 5.4.1)."""
-  use_z_sampling: bool = struct.field(pytree_node=False, default=True)
+  use_z_sampling: Annotated[bool, BOOLEAN] = struct.field(pytree_node=False, default=True)
   """True: sample Z* (Eq. 18) and follow g_Q + |eps| g_s; False: no Z* samples (K = 1, z* = Q_UB), gradient of Q_UB only (DOAC)."""
-  quantile_bandwidth: float = struct.field(pytree_node=False, default=1.06)
+  quantile_bandwidth: Annotated[float, positive()] = struct.field(pytree_node=False, default=1.06)
   """Smooth quantile CDF bandwidth h = quantile_bandwidth * std_i(zE) * N^(-1/5) (Silverman's rule; our choice)."""
-  variance_eps: float = struct.field(pytree_node=False, default=DEFAULT_VARIANCE_EPS)
+  variance_eps: Annotated[float, positive()] = struct.field(pytree_node=False, default=DEFAULT_VARIANCE_EPS)
   """eps in sigma_ale = sqrt(var_i zbar_i + eps) (Eq. 17) and in the spread of zE; keeps N = 1 finite."""
 
   @property
@@ -153,31 +156,12 @@ class ExplorationSettings:
     return 0.5 * self.exploration_ratio**2
 
   def validate(self) -> "ExplorationSettings":
-    """Checks every option without compiling; raises ValueError naming the bad value and the valid
-    ones. Traced (float) fields are checked only when concrete, so this also runs under jit."""
-    _check_choice("variant", self.variant, VARIANTS)
-    _check_choice("shift_rule", self.shift_rule, SHIFT_RULES)
-    _check_choice("quantile_cdf", self.quantile_cdf, QUANTILE_CDFS)
-    _check_choice("m_form", self.m_form, M_FORMS)
-    if not isinstance(self.use_z_sampling, (bool, np.bool_)):
-      raise ValueError(f"ExplorationSettings.use_z_sampling must be True or False; "
-                       f"got {self.use_z_sampling!r}")
-    if (isinstance(self.num_samples, (bool, np.bool_))
-        or not isinstance(self.num_samples, (int, np.integer)) or self.num_samples < 1):
-      raise ValueError(f"ExplorationSettings.num_samples must be an integer >= 1; "
-                       f"got {self.num_samples!r}")
-    for name, lower, strict in (("exploration_ratio", 0.0, False), ("beta", 0.0, False),
-                                ("normaliser_c", 0.0, True), ("oac_beta_ub", 0.0, False),
-                                ("oac_delta", 0.0, False), ("quantile_bandwidth", 0.0, True),
-                                ("variance_eps", 0.0, True)):
-      value = getattr(self, name)
-      if isinstance(value, jax.core.Tracer):
-        continue
-      arr = np.asarray(value, dtype=np.float64)
-      ok = np.all(arr > lower) if strict else np.all(arr >= lower)
-      if not (ok and np.all(np.isfinite(arr))):
-        raise ValueError(f"ExplorationSettings.{name} must be finite and "
-                         f"{'>' if strict else '>='} {lower}; got {value!r}")
+    """Checks every field against its declared range without compiling; raises ``UserError``
+    naming each bad value and the valid ones. Traced (float) fields are checked only when
+    concrete, so this also runs under jit."""
+    problems = check_fields(self)
+    if problems:
+      raise UserError("; ".join(problems))
     return self
 
 
@@ -269,7 +253,7 @@ def quantile_log_cdf(z_star: Array, z_e: Array, cdf: str = "smooth", bandwidth: 
   "smooth": mean_i ndtr((z*_k - zE_i) / h), h = bandwidth * sqrt(var_i zE + eps) * N^(-1/5);
   "hard": mean_i 1[zE_i <= z*_k] (log 0 = -inf; the caller clips)."""
   chex.assert_rank([z_star, z_e], 1)
-  _check_choice("quantile_cdf", cdf, QUANTILE_CDFS)
+  _check_choice("quantile_cdf", cdf)
   n = z_e.shape[0]
   if cdf == "hard":
     frac = jnp.mean((z_e[None, :] <= z_star[:, None]).astype(z_star.dtype), axis=-1)
@@ -284,7 +268,7 @@ def m_coefficients(log_g: Array, sigma_t: Array, m_form: str = "paper") -> Array
   """Eq. 13's m_k,i = log G_k + 1 - log sqrt(2 pi) - log sigma_T,i, shape [K, A]; ones for
   ``m_form="one"`` (OAC/DOAC)."""
   chex.assert_rank([log_g, sigma_t], 1)
-  _check_choice("m_form", m_form, M_FORMS)
+  _check_choice("m_form", m_form)
   if m_form == "one":
     return jnp.ones((log_g.shape[0], sigma_t.shape[0]), sigma_t.dtype)
   return log_g[:, None] + (1.0 - _LOG_SQRT_2PI) - jnp.log(sigma_t)[None, :]
@@ -304,7 +288,7 @@ def whitened_shift(v: Array, sigma_t: Array, exploration_ratio, shift_rule: str 
   """Sigma_T^(-1/2) (mu_E - mu_T) for v = m * g of shape [K, A]; its Euclidean norm is the shift's
   Mahalanobis length (computed in whitened form so a tiny sigma_T cannot underflow it)."""
   chex.assert_rank([v, sigma_t], [2, 1])
-  _check_choice("shift_rule", shift_rule, SHIFT_RULES)
+  _check_choice("shift_rule", shift_rule)
   if shift_rule == "eq13":
     v = jnp.mean(v, axis=0, keepdims=True)
   w = sigma_t * v  # Sigma^(1/2) v, so that Sigma v / ||v||_Sigma = Sigma^(1/2) w / ||w||
