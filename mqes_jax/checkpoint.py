@@ -1,22 +1,38 @@
 """Orbax checkpoints of a run: the full training state of every seed, plus the acting params.
 
-Layout: ``RUN_DIR/checkpoints/<epochs done>/{state,params}`` through an orbax
-``CheckpointManager`` (it writes to a temporary directory and renames, so a kill never leaves a
-half-written checkpoint; only the newest is kept). ``state`` is the vmapped ``SeedState`` (actor,
-critics, targets, optimiser states, temperature, replay buffer, environment state, keys,
-counters); ``params`` holds only actor and critic parameters, for ``load_params``.
+Layout: ``RUN_DIR/checkpoints/<epochs done>/{state,params,digest}`` through an orbax
+``CheckpointManager``. ``state`` is the vmapped ``SeedState`` (actor, critics, targets, optimiser
+states, temperature, replay buffer, environment state, keys, counters); ``params`` holds only
+actor and critic parameters, for ``load_params``; ``digest`` a checksum of every array of both.
 Typed PRNG keys are stored as their raw ``key_data`` and re-wrapped on restore.
+
+Damage is survivable: the two newest checkpoints are kept, and orbax writes each to a temporary
+directory that it renames when complete, so a kill or a full disk mid-write leaves the previous
+ones intact (the temporary is removed when the next manager opens the folder). On resume, a
+checkpoint that cannot be read, or whose arrays differ from their digest (a flipped byte reads
+back without any error from TensorStore), is named in one line and set aside, and the previous
+one is used (``restore_newest_readable``).
 """
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import orbax.checkpoint as ocp
+
+from mqes_jax.errors import UserError, one_line
+
+KEEP = 2
+"""Checkpoints kept: the newest, and the one to fall back to when the newest cannot be read."""
+UNREADABLE = ".unreadable-checkpoints"
+"""Where unreadable checkpoints are set aside (in the run folder), so that saving goes on beside good ones."""
 
 
 def _is_key(x) -> bool:
@@ -56,47 +72,153 @@ def acting_params(states) -> dict[str, Any]:
 def _manager(run_dir) -> ocp.CheckpointManager:
   return ocp.CheckpointManager(
       Path(run_dir).absolute() / "checkpoints",
-      options=ocp.CheckpointManagerOptions(max_to_keep=2, create=True, cleanup_tmp_directories=True),
-      item_names=("state", "params"),
+      options=ocp.CheckpointManagerOptions(max_to_keep=KEEP, create=True, cleanup_tmp_directories=True),
+      item_names=("state", "params", "digest"),
   )
+
+
+def _words(x) -> jax.Array:
+  """The bits of ``x`` as uint32 words (narrower types widened, 8-byte ones split in two)."""
+  if x.dtype == jnp.bool_:
+    x = x.astype(jnp.uint8)
+  size = jnp.dtype(x.dtype).itemsize
+  if size == 4:
+    return jax.lax.bitcast_convert_type(x, jnp.uint32)
+  if size < 4:
+    return jax.lax.bitcast_convert_type(x, {1: jnp.uint8, 2: jnp.uint16}[size]).astype(jnp.uint32)
+  return jax.lax.bitcast_convert_type(x, jnp.uint32)  # [..., size // 4]
+
+
+@jax.jit
+def _digests(flat: dict[str, jax.Array]) -> dict[str, jax.Array]:
+  """A uint32 checksum per array: sum of word_i * (2654435761 i + 1) mod 2^32. The weights are
+  odd, so any change of one word changes it; integer sums are exact in any order, so it does not
+  depend on the devices or the sharding."""
+  def one(x):
+    w = _words(x)
+    weights = jnp.arange(w.size, dtype=jnp.uint32).reshape(w.shape) * jnp.uint32(2654435761) + jnp.uint32(1)
+    return jnp.sum(w * weights, dtype=jnp.uint32)
+
+  return {k: one(v) for k, v in flat.items()}
+
+
+def digest(flat: dict[str, jax.Array]) -> dict[str, int]:
+  return {k: int(np.asarray(v.addressable_data(0))) for k, v in _digests(flat).items()}
 
 
 def save(run_dir, epochs_done: int, states) -> None:
   """Saves the vmapped states after ``epochs_done`` epochs; blocks until the write is complete."""
+  state, params = keys_to_data(states), keys_to_data(acting_params(states))
   with _manager(run_dir) as manager:
     manager.save(
         epochs_done,
         args=ocp.args.Composite(
-            state=ocp.args.StandardSave(keys_to_data(states)),
-            params=ocp.args.StandardSave(keys_to_data(acting_params(states))),
+            state=ocp.args.StandardSave(state),
+            params=ocp.args.StandardSave(params),
+            digest=ocp.args.JsonSave({"state": digest(state), "params": digest(params)}),
         ),
     )
     manager.wait_until_finished()
 
 
-def latest_epoch(run_dir) -> int | None:
+def all_epochs(run_dir) -> list[int]:
+  """Epochs of the checkpoints kept, oldest first."""
   if not (Path(run_dir) / "checkpoints").exists():
-    return None
+    return []
   with _manager(run_dir) as manager:
-    return manager.latest_step()
+    return sorted(manager.all_steps())
+
+
+def latest_epoch(run_dir) -> int | None:
+  epochs = all_epochs(run_dir)
+  return epochs[-1] if epochs else None
+
+
+@contextlib.contextmanager
+def _quiet_asyncio():
+  """A failed TensorStore read leaves futures whose errors asyncio logs at exit, several lines
+  each; the failure itself is reported (and handled) by the caller."""
+  logger = logging.getLogger("asyncio")
+  level = logger.level
+  logger.setLevel(logging.CRITICAL)
+  try:
+    yield
+  finally:
+    logger.setLevel(level)
+
+
+def _restore_item(run_dir, item: str, like, step: int | None):
+  """Item ``item`` of checkpoint ``step`` (None: the newest), shaped like ``like``, checked
+  against its digest where the checkpoint has one; (tree, step)."""
+  with _manager(run_dir) as manager, _quiet_asyncio():
+    step = manager.latest_step() if step is None else step
+    if step is None:
+      raise FileNotFoundError(f"no checkpoint under {run_dir}/checkpoints")
+    abstract = jax.eval_shape(keys_to_data, like)
+    args = {item: ocp.args.StandardRestore(abstract)}
+    has_digest = (Path(manager.directory) / str(step) / "digest").exists()
+    if has_digest:
+      args["digest"] = ocp.args.JsonRestore()
+    restored = manager.restore(step, args=ocp.args.Composite(**args))
+  if has_digest:
+    expected, found = restored["digest"][item], digest(restored[item])
+    bad = [k for k in found if expected.get(k) != found[k]]
+    if bad or set(expected) != set(found):
+      raise ValueError(f"{len(bad)} array(s) differ from their checksum, e.g. {(bad or ['a missing one'])[0]}")
+  return data_to_keys(restored[item], like), step
 
 
 def restore_states(run_dir, like_states, epochs_done: int | None = None):
   """The full vmapped states, shaped like ``like_states`` (arrays or ShapeDtypeStructs)."""
-  with _manager(run_dir) as manager:
-    step = manager.latest_step() if epochs_done is None else epochs_done
-    if step is None:
-      raise FileNotFoundError(f"no checkpoint under {run_dir}/checkpoints")
-    abstract = jax.eval_shape(keys_to_data, like_states)
-    restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
-  return data_to_keys(restored["state"], like_states), step
+  return _restore_item(run_dir, "state", like_states, epochs_done)
+
+
+def restore_newest_readable(run_dir, like_states, log: Callable[[str], None] = print):
+  """(states, epoch) of the newest checkpoint that reads back intact. Each one that does not is
+  named in one line with the reason, and once an older one has been read, set aside to
+  ``RUN_DIR/.unreadable-checkpoints`` (new checkpoints must not rank below a broken one). When none
+  can be read, raises ``UserError`` saying how to start afresh."""
+  epochs = sorted(all_epochs(run_dir), reverse=True)
+  if not epochs:
+    raise FileNotFoundError(f"no checkpoint under {run_dir}/checkpoints")
+  reasons = []
+  for i, epoch in enumerate(epochs):
+    try:
+      states, _ = restore_states(run_dir, like_states, epoch)
+    except Exception as e:  # noqa: BLE001 -- whatever fails to read makes this checkpoint unusable
+      why = one_line(_root_cause(e))
+      reasons.append(f"epoch {epoch}: {why}")
+      if i + 1 < len(epochs):
+        log(f"checkpoint {Path(run_dir) / 'checkpoints' / str(epoch)} cannot be read ({why}); "
+            f"trying the previous one (epoch {epochs[i + 1]})")
+      continue
+    for bad in epochs[:i]:
+      _set_aside(run_dir, bad)
+    return states, epoch
+  raise UserError(f"no checkpoint in {Path(run_dir) / 'checkpoints'} can be read ({'; '.join(reasons)}); "
+                  f"pass --overwrite to move this run aside and start afresh")
+
+
+def _root_cause(e: BaseException) -> BaseException:
+  """TensorStore's own error (e.g. "Truncated Zstd-compressed stream") lies under orbax's."""
+  while (e.__cause__ or e.__context__) is not None:
+    e = e.__cause__ or e.__context__
+  return e
+
+
+def _set_aside(run_dir, epoch: int) -> None:
+  if jax.process_index() == 0:
+    target = Path(run_dir) / UNREADABLE / str(epoch)
+    n = 1
+    while target.exists():
+      target, n = Path(run_dir) / UNREADABLE / f"{epoch}-{n}", n + 1
+    target.parent.mkdir(parents=True, exist_ok=True)
+    (Path(run_dir) / "checkpoints" / str(epoch)).rename(target)
+  if jax.process_count() > 1:
+    from jax.experimental import multihost_utils
+
+    multihost_utils.sync_global_devices(f"checkpoint {epoch} set aside")
 
 
 def restore_acting_params(run_dir, like_params) -> dict[str, Any]:
-  with _manager(run_dir) as manager:
-    step = manager.latest_step()
-    if step is None:
-      raise FileNotFoundError(f"no checkpoint under {run_dir}/checkpoints")
-    abstract = jax.eval_shape(keys_to_data, like_params)
-    restored = manager.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore(abstract)))
-  return data_to_keys(restored["params"], like_params)
+  return _restore_item(run_dir, "params", like_params, None)[0]

@@ -56,10 +56,23 @@ def _field_types(cls) -> dict[str, Any]:
   return typing.get_type_hints(cls)
 
 
+def _parser_of(kind):
+  """``text -> value`` for a field of type ``kind``, named after the type, so that argparse's
+  message reads "invalid float value: 'abc'"."""
+  base = kind
+  if typing.get_origin(kind) is typing.Union:  # Optional[T]: named T
+    base = next(a for a in typing.get_args(kind) if a is not type(None))
+  parse = lambda text: _parse_value(kind, text)
+  parse.__name__ = getattr(typing.get_origin(base) or base, "__name__", "setting")
+  return parse
+
+
 def _add_dataclass_flags(parser, cls, group_name: str | None = None):
   from mqes_jax.config import field_docs
+  from mqes_jax.ranges import field_ranges
 
   docs = field_docs(cls)
+  ranges = field_ranges(cls)
   hints = _field_types(cls)
   group = parser.add_argument_group(group_name) if group_name else parser
   for f in dataclasses.fields(cls):
@@ -67,10 +80,11 @@ def _add_dataclass_flags(parser, cls, group_name: str | None = None):
       continue
     kind = hints[f.name]
     default = f.default if f.default is not dataclasses.MISSING else None
+    valid = ranges[f.name].describe() if f.name in ranges and ranges[f.name].kind != "named" else None
     group.add_argument(
         f"--{f.name.replace('_', '-')}", dest=f.name, default=argparse.SUPPRESS, metavar=f.name.upper(),
-        type=lambda text, kind=kind: _parse_value(kind, text),
-        help=_escape_percent(f"{docs.get(f.name, '')} (default: {default})"))
+        type=_parser_of(kind),
+        help=_escape_percent(f"{docs.get(f.name, '')} ({f'valid: {valid}; ' if valid else ''}default: {default})"))
 
 
 def _config_from_args(ns: argparse.Namespace):
@@ -80,11 +94,18 @@ def _config_from_args(ns: argparse.Namespace):
   return config_from_flat({k: v for k, v in vars(ns).items() if k in names})
 
 
+class _Parser(argparse.ArgumentParser):
+  """Bad arguments are one line (argparse's default prints the whole usage first), exit code 2."""
+
+  def error(self, message):
+    self.exit(2, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
   from mqes_jax.config import LearningHyperparams, TrainConfig
   from mqes_jax.exploration import ExplorationSettings
 
-  parser = argparse.ArgumentParser(prog="mqes-jax", description="MQES and its baselines on Brax MJX tasks.")
+  parser = _Parser(prog="mqes-jax", description="MQES and its baselines on Brax MJX tasks.")
   sub = parser.add_subparsers(dest="command")
 
   train = sub.add_parser("train", help="train one configuration over one or more seeds",
@@ -93,6 +114,9 @@ def build_parser() -> argparse.ArgumentParser:
   _add_dataclass_flags(train, LearningHyperparams, "learning hyperparameters (traced)")
   _add_dataclass_flags(train, ExplorationSettings, "exploration step (oac, doac, mqes_g, mqes_q)")
   train.add_argument("--out", default=None, help=f"output directory (default: {DEFAULT_OUT}/TASK-ALGO)")
+  train.add_argument("--overwrite", action="store_true",
+                     help="if --out holds a run with other settings, move it aside (to OUT/.replaced/N) and "
+                          "start afresh; without it such a folder is refused")
   train.add_argument("--no-progress", action="store_true", help="no progress bar")
 
   import importlib
@@ -117,16 +141,12 @@ def build_parser() -> argparse.ArgumentParser:
 def cmd_train(ns) -> int:
   from mqes_jax.runner import train_run
 
-  config = _config_from_args(ns)
-  try:
-    config.validate()
-  except ValueError as e:
-    print(f"mqes-jax train: error: {e}", file=sys.stderr)
-    return 2
+  config = _config_from_args(ns).validate()  # a UserError names every bad setting
   out = ns.out or os.path.join(DEFAULT_OUT, f"{config.task}-{config.algo}")
   print(f"training {config.algo} on {config.task}: {config.seeds} seed(s) x {config.steps:,} steps -> {out}",
         file=sys.stderr)
-  result = train_run(config, out, progress=not ns.no_progress, log=lambda m: print(m, file=sys.stderr))
+  result = train_run(config, out, progress=not ns.no_progress, log=lambda m: print(m, file=sys.stderr),
+                     overwrite=ns.overwrite)
   summary = result["summary"]
   print(f"results: {out}/metrics.csv (per-epoch metrics), {out}/config.json, {out}/summary.json",
         file=sys.stderr)
@@ -135,11 +155,23 @@ def cmd_train(ns) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+  """Runs a subcommand. A ``UserError`` (a bad setting, file or folder) is printed as one line,
+  with exit code 2 and no traceback; any other exception is a bug and keeps its traceback."""
+  from mqes_jax.errors import UserError
+
   parser = build_parser()
   argv = list(sys.argv[1:] if argv is None else argv)
   if not argv:
     argv = ["train"]
   ns = parser.parse_args(argv)
+  try:
+    return _dispatch(parser, ns)
+  except UserError as e:
+    print(f"mqes-jax {ns.command}: error: {' '.join(str(e).split())}", file=sys.stderr)
+    return 2
+
+
+def _dispatch(parser, ns) -> int:
   if ns.command == "train":
     return cmd_train(ns)
   if ns.command == "tasks":

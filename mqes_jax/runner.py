@@ -6,6 +6,7 @@ per-epoch metrics come to the host. Files are written atomically (write, then re
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import io
@@ -20,10 +21,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mqes_jax import replay_buffer
+from mqes_jax import replay_buffer, run_folder
 from mqes_jax.atomic_files import atomic_write_text, remove_stale_temporaries
 from mqes_jax.config import TrainConfig
-from mqes_jax.train import Trainer, make_trainer
+from mqes_jax.train import NONFINITE_COUNTS, Trainer, make_trainer
 
 LEADING_COLUMNS = ("seed", "epoch", "env_steps", "eval_return", "train_return")
 
@@ -247,11 +248,46 @@ def _run_record(config: TrainConfig, grid) -> dict:
   return json.loads(json.dumps(config.to_dict() | ({"grid": list(grid)} if grid else {})))
 
 
-def _config_matches(out: Path, record: dict) -> bool:
-  try:
-    return json.loads((out / "config.json").read_text()) == record
-  except FileNotFoundError:
-    return False
+def _default_record() -> dict:
+  """The record of a default config: what a setting missing from an older config.json was."""
+  return _run_record(TrainConfig(), None)
+
+
+def folder_conflict(config: TrainConfig, out_dir, grid: Sequence[dict] | None = None) -> str | None:
+  """Why ``out_dir`` cannot hold this run (another run's settings, files without a config.json),
+  or None; reads only, so a sweep checks every cell before its first compile."""
+  return run_folder.conflict(Path(out_dir), _run_record(config, grid), _default_record())
+
+
+def member_name(member: dict) -> str:
+  """"seed 3", or "seed 3 (learning_rate=0.1)" for a grid point's member."""
+  point = ", ".join(f"{k}={v}" for k, v in member.items() if k != "seed")
+  return f"seed {member['seed']}" + (f" ({point})" if point else "")
+
+
+def diverged_members(rows: Sequence[dict], members: Sequence[dict]) -> list[dict]:
+  """The members with a non-finite loss, Q-value or transition in any row: each member's label
+  with ``epoch`` (the first such epoch) and the totals of the counts (``NONFINITE_COUNTS``)."""
+  found = {}
+  for r in rows:
+    counts = {k: r.get(k) for k in NONFINITE_COUNTS}
+    if not any(isinstance(v, (int, float)) and v == v and v > 0 for v in counts.values()):
+      continue
+    key = json.dumps({k: r[k] for k in members[0]})
+    entry = found.setdefault(key, {**{k: r[k] for k in members[0]}, "epoch": r["epoch"],
+                                   **{k: 0 for k in NONFINITE_COUNTS}})
+    entry["epoch"] = min(entry["epoch"], r["epoch"])
+    for k, v in counts.items():
+      entry[k] += int(v) if isinstance(v, (int, float)) and v == v else 0
+  order = [json.dumps(m) for m in members]
+  return sorted(found.values(), key=lambda e: order.index(json.dumps({k: e[k] for k in members[0]})))
+
+
+def divergence_warning(entry: dict) -> str:
+  label = {k: v for k, v in entry.items() if k not in ("epoch", *NONFINITE_COUNTS)}
+  return (f"warning: {member_name(label)} diverged at epoch {entry['epoch']}: "
+          f"{entry['nonfinite_updates']} gradient step(s) with a non-finite loss or Q-value, "
+          f"{entry['nonfinite_transitions']} non-finite transition(s) left out of the replay buffer")
 
 
 def _parse_cell(text: str):
@@ -280,12 +316,17 @@ def _read_rows(path: Path, last_epoch: int) -> list[dict]:
 def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = True, log=print,
               resume: bool = True, checkpoint_every_s: float | None = 300.0, devices=None,
               max_chunks: int | None = None, grid: Sequence[dict] | None = None,
-              stop_at: float | None = None) -> dict[str, Any]:
+              stop_at: float | None = None, overwrite: bool = False) -> dict[str, Any]:
   """Trains ``config.seeds`` seeds of one configuration as one program; writes to ``out_dir``:
   config.json, metrics.csv (rewritten atomically after each chunk), orbax checkpoints, summary.json.
 
-  resume: continue from the newest checkpoint in ``out_dir`` if its config.json equals ``config``
+  The folder is this run's alone: a second process writing it is refused (``run_folder.lock``),
+  and so is a folder holding a run with other settings (``UserError`` naming each difference).
+  resume: continue from the newest readable checkpoint in ``out_dir`` when it holds this run
   (bit-identical to an uninterrupted run on the same device); a finished run is not recomputed.
+  False: start afresh, as ``overwrite``.
+  overwrite: a folder holding another run's files is taken over: they are moved aside to
+  ``out_dir/.replaced/N``, then the run starts afresh.
   checkpoint_every_s: seconds between checkpoints (None: only at the end; 0: after every chunk).
   devices: the seed axis is sharded over these (default: all visible devices).
   max_chunks: stop after this many chunks (for tests of interruption).
@@ -296,16 +337,35 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
     [{"algo": "sac"}, {"algo": "dsac"}, {"algo": "mqes_g"}] runs the three as members of one
     program (metrics rows carry "algo").
   """
-  from mqes_jax import checkpoint
-
   config.validate()
   members = grid_members(config, grid)
-  record = _run_record(config, grid)
   out = Path(out_dir)
-  out.mkdir(parents=True, exist_ok=True)
-  if jax.process_index() == 0:  # the one writer of the run's files
-    remove_stale_temporaries(out)
-  if resume and (out / "summary.json").exists() and _config_matches(out, record):
+  run_folder.make_folder(out)
+  writer = jax.process_index() == 0  # the one writer of the run's files
+  with run_folder.lock(out) if writer else contextlib.nullcontext():
+    conflict = folder_conflict(config, out, grid)
+    # process 0's view decides for all (jax.distributed): they must all stop, or none
+    if agreed(bool(conflict) and resume and not overwrite):
+      raise run_folder.refusal(conflict or f"{out} holds another run")
+    if writer:
+      remove_stale_temporaries(out)
+      if conflict or not resume and any((out / name).exists() for name in run_folder.RUN_FILES):
+        log(f"{out}: moved the earlier run to {run_folder.move_aside(out)}; starting afresh")
+    if jax.process_count() > 1:
+      from jax.experimental import multihost_utils
+
+      multihost_utils.sync_global_devices(f"run folder {out} ready")
+    return _train_in_folder(config, out, members, grid, progress, log, checkpoint_every_s, devices,
+                            max_chunks, stop_at)
+
+
+def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, progress: bool, log,
+                     checkpoint_every_s, devices, max_chunks, stop_at) -> dict[str, Any]:
+  """``train_run`` in a folder that is this run's alone: empty, or holding this very run."""
+  from mqes_jax import checkpoint
+
+  record = _run_record(config, grid)
+  if (out / "summary.json").exists():
     log(f"{out}: already finished; skipping")
     return {"summary": json.loads((out / "summary.json").read_text()), "states": None,
             "rows": _read_rows(out / "metrics.csv", config.num_epochs), "trainer": None, "skipped": True,
@@ -323,10 +383,9 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
   init = jax.jit(jax.vmap(trainer.init), out_shardings=seed_sharding(mesh))
   inputs = member_inputs(config, members)
   first_epoch, rows = 0, []
-  done_epochs = checkpoint.latest_epoch(out) if resume and _config_matches(out, record) else None
-  if done_epochs:
+  if checkpoint.latest_epoch(out):
     like = jax.eval_shape(init, *inputs)
-    states, first_epoch = checkpoint.restore_states(out, like, done_epochs)
+    states, first_epoch = checkpoint.restore_newest_readable(out, like, log)
     states = jax.device_put(states, seed_sharding(mesh))
     rows = _read_rows(out / "metrics.csv", first_epoch)
     log(f"resuming {out} from epoch {first_epoch}")
@@ -347,6 +406,8 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
   bar.start()
   t_run, last_save = time.perf_counter(), time.perf_counter()
   steps_run, chunks_run, epoch = 0, 0, first_epoch
+  # members whose divergence has been reported (before a resume too: one warning per member)
+  warned = {json.dumps({k: e[k] for k in members[0]}) for e in diverged_members(rows, members)}
   chunk_s = 0.0  # the longest chunk so far: the next one is assumed to take as long
   while epoch < config.num_epochs and (max_chunks is None or chunks_run < max_chunks):
     if stop_at is not None and agreed(time.time() + chunk_s > stop_at):
@@ -361,7 +422,12 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
       log(f"epochs {epoch}-{epoch + chunk_epochs}{' (warm-up)' if epoch + chunk_epochs <= config.warmup_epochs else ''}: "
           f"{this_chunk_s:.1f}s, {1e3 * this_chunk_s / (chunk_epochs * config.iterations_per_epoch):.2f} ms per step"
           + (f" (of {config.num_envs} environments each)" if config.num_envs > 1 else ""))
-    rows.extend(metrics_rows(metrics, members, epoch))
+    new_rows = metrics_rows(metrics, members, epoch)
+    rows.extend(new_rows)
+    for entry in diverged_members(new_rows, members):
+      if json.dumps({k: entry[k] for k in members[0]}) not in warned:
+        warned.add(json.dumps({k: entry[k] for k in members[0]}))
+        log(divergence_warning(entry))
     if jax.process_index() == 0:
       atomic_write_text(out / "metrics.csv", rows_to_csv(rows))
     chunks_run += 1
@@ -396,6 +462,8 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
       "seeds": [m["seed"] for m in members],
       **({"grid": [{k: v for k, v in m.items() if k != "seed"} for m in members]} if grid else {}),
       "final_eval_return": [final.get(json.dumps(m)) for m in members],
+      # members with a non-finite loss, Q-value or transition, and the first epoch it happened
+      "diverged": diverged_members(rows, members),
       "env_steps_per_seed": config.steps,
       "compile_s": round(compile_s, 2),
       "run_s": round(run_s, 2),

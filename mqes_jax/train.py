@@ -15,6 +15,7 @@ environment calls, which is what a latency-bound GPU step costs.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -103,6 +104,11 @@ class Trainer(NamedTuple):
 
 
 UPDATE_METRICS = ("critic_loss", "actor_loss", "alpha", "entropy", "q_mean")
+DIVERGENCE_METRICS = ("critic_loss", "actor_loss", "q_mean")
+"""A gradient step where any of these is not finite counts as diverged."""
+NONFINITE_COUNTS = ("nonfinite_updates", "nonfinite_transitions")
+"""Per-epoch counts (metrics.csv columns): gradient steps with a non-finite DIVERGENCE_METRICS
+value, and environment transitions with a NaN or inf (left out of the replay buffer)."""
 
 
 def _adam():
@@ -348,8 +354,9 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
       stepped = jax.tree.map(lambda x: x[0] if num_envs == 1 else x[:num_envs], stepped)
     env, transition, info = per_env(task.advance)(state.env, action, stepped, fresh)
     add = replay_buffer.add if num_envs == 1 else replay_buffer.add_batch
+    finite = replay_buffer.all_finite(transition, batched=num_envs > 1)  # others are counted, not stored
     state = state.replace(env=env, key=key, env_steps=state.env_steps + num_envs,
-                          buffer=add(state.buffer, transition))
+                          buffer=add(state.buffer, transition, finite))
 
     def learn_step(state, k_update):
       k_sample, k = jax.random.split(k_update)
@@ -364,7 +371,11 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
       return state, {k: jnp.full(() if num_envs == 1 else (num_envs,), jnp.nan) for k in UPDATE_METRICS}
 
     state, update_metrics = jax.lax.cond(learn, learn_steps, skip_steps, state)
-    step_metrics = dict(done=info.done, episode_return=info.episode_return, **update_metrics, **diagnostics)
+    finite_update = functools.reduce(
+        jnp.logical_and, [jnp.isfinite(update_metrics[k]) for k in DIVERGENCE_METRICS])
+    step_metrics = dict(done=info.done, episode_return=info.episode_return, **update_metrics,
+                        **diagnostics, nonfinite_updates=jnp.sum(learn & ~finite_update, dtype=jnp.int32),
+                        nonfinite_transitions=jnp.sum(~finite, dtype=jnp.int32))
     if evaluation is None:
       return state, step_metrics
     return state, step_metrics, episodes
@@ -424,8 +435,9 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
         jnp.arange(config.iterations_per_epoch, dtype=jnp.int32))
     done = m.pop("done")
     returns = m.pop("episode_return")
+    counts = {k: jnp.sum(m.pop(k), dtype=jnp.int32) for k in NONFINITE_COUNTS}
     episodes = jnp.sum(done)
-    metrics = {k: jnp.mean(v) for k, v in m.items()}
+    metrics = {k: jnp.mean(v) for k, v in m.items()} | counts
     # Mean return of the training episodes that ended in this epoch (NaN if none did).
     metrics["train_return"] = jnp.where(episodes > 0, jnp.sum(done * returns) / jnp.maximum(episodes, 1), jnp.nan)
     metrics["train_episodes"] = episodes.astype(jnp.int32)
