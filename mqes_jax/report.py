@@ -19,6 +19,13 @@ A seed's score is the mean eval_return over its last K evaluations (``--last-epo
 whose seeds have not all reached the configured budget, or that has fewer seeds than configured,
 is marked incomplete everywhere it appears.
 
+Diverged seeds (``DIVERGED_RULE``): a seed whose metrics.csv rows count a non-finite loss, Q-value
+or transition (the runner's ``nonfinite_*`` columns) is left out of its cell's mean, std, IQM,
+orderings and learning curve, and listed, with the first epoch it diverged, wherever the cell
+appears: marked in results.md (and its "Diverged seeds" section), a ``diverged`` column of
+scores.csv, ``diverged_seeds`` in cells.csv and the cell's status. Its evaluations after the
+divergence are NaN (missing), so a score from the ones before would look like a result.
+
 Pure NumPy + matplotlib (Agg); importing this module imports neither JAX nor matplotlib.
 """
 
@@ -170,7 +177,8 @@ def orderings(results: list[dict], reps: int = DEFAULT_BOOTSTRAP, seed: int = DE
   """The paper's orderings per task, judged on cells labelled by the bare algorithm name.
 
   "supports": the interval of mean(A) - mean(B) lies above 0 (A better); "contradicts": below 0;
-  "cannot tell": it covers 0 at this number of seeds. Incomplete cells are not judged.
+  "cannot tell": it covers 0 at this number of seeds. Incomplete cells are not judged; diverged
+  seeds are left out (``DIVERGED_RULE``).
   """
   by_key = {(r["task"], r["label"]): r for r in results}
   rows = []
@@ -185,8 +193,8 @@ def orderings(results: list[dict], reps: int = DEFAULT_BOOTSTRAP, seed: int = DE
                            "verdict": "not judged (incomplete cell)"})
         continue
       rng = np.random.default_rng([seed, zlib.crc32(f"{task}|{better}|{worse}".encode())])
-      d, lo, hi = difference_ci([v for v, _ in ra["scores"].values()], [v for v, _ in rb["scores"].values()],
-                                reps, rng)
+      kept = lambda r: [v for s, (v, _) in r["scores"].items() if s not in r["diverged"]]
+      d, lo, hi = difference_ci(kept(ra), kept(rb), reps, rng)
       rows.append(row | {"difference": d, "lo": lo, "hi": hi, "verdict": ordering_verdict(lo, hi)})
   return rows
 
@@ -202,12 +210,21 @@ def sample_std(x) -> float:
 # ------------------------------------------------------------------------------------------------
 
 
+DIVERGENCE_COLUMNS = ("nonfinite_updates", "nonfinite_transitions")
+"""metrics.csv columns counting an epoch's non-finite gradient steps and transitions (the runner's
+``NONFINITE_COUNTS``, spelled here so that the report imports no JAX)."""
+
+DIVERGED_RULE = ("diverged seeds (a non-finite loss, Q-value or transition in metrics.csv) are left out of "
+                 "mean, std, IQM, orderings and curves, and listed")
+
+
 @dataclasses.dataclass
 class SeedData:
   env_steps: np.ndarray  # [epochs] env steps of every logged epoch
   eval_steps: np.ndarray  # [evals] env steps of epochs with a finite eval_return, ascending
   eval_returns: np.ndarray  # [evals]
   source: str
+  diverged_epoch: int | None = None  # first epoch with a non-finite count (None: never diverged)
 
   @property
   def steps_reached(self) -> int:
@@ -412,9 +429,16 @@ def _run_units(run: Path, config: dict) -> list[tuple[dict, dict[Any, SeedData],
       ok = np.isfinite(evals)
       order = np.argsort(steps[ok], kind="stable")
       seeds[s] = SeedData(env_steps=steps, eval_steps=steps[ok][order], eval_returns=evals[ok][order],
-                          source=str(run))
+                          source=str(run), diverged_epoch=_diverged_epoch(srows))
     units.append((point, seeds, expected, forced))
   return units
+
+
+def _diverged_epoch(rows: list[dict]) -> int | None:
+  """The first epoch whose row counts a non-finite update or transition (None: none does)."""
+  epochs = [int(_float(r.get("epoch"))) for r in rows
+            if any(_float(r.get(c)) > 0 for c in DIVERGENCE_COLUMNS) and math.isfinite(_float(r.get("epoch")))]
+  return min(epochs) if epochs else None
 
 
 def load_cells(root: str | os.PathLike, skip: Iterable[str | os.PathLike] = (),
@@ -517,7 +541,8 @@ def cell_results(cell: Cell, last_epochs: int = DEFAULT_LAST_EPOCHS, bootstrap: 
                  seed: int = DEFAULT_SEED, iqm_method: str = "trim") -> dict[str, Any]:
   seed_ids = sorted(cell.seeds, key=lambda s: (str(type(s)), s))
   scored = {s: seed_score(cell.seeds[s], last_epochs) for s in seed_ids}
-  scores = np.array([scored[s][0] for s in seed_ids if np.isfinite(scored[s][0])])
+  diverged = {s: cell.seeds[s].diverged_epoch for s in seed_ids if cell.seeds[s].diverged_epoch is not None}
+  scores = np.array([scored[s][0] for s in seed_ids if np.isfinite(scored[s][0]) and s not in diverged])
   lo_steps, hi_steps = cell.steps_range
   point, ci_lo, ci_hi = iqm_ci(scores, reps=bootstrap, rng=_cell_rng(seed, cell), method=iqm_method)
   paper = paper_results.paper_value(cell.task, cell.algo)
@@ -529,9 +554,11 @@ def cell_results(cell: Cell, last_epochs: int = DEFAULT_LAST_EPOCHS, bootstrap: 
     why.append(f"steps {_steps_text(lo_steps)} of {_steps_text(cell.budget)}")
   if cell.missing_seeds and cell.seeds:
     why.append(f"{len(cell.seeds)} of {len(cell.expected_seeds | set(cell.seeds))} seeds")
-  unscored = [s for s in seed_ids if not np.isfinite(scored[s][0])]
+  unscored = [s for s in seed_ids if not np.isfinite(scored[s][0]) and s not in diverged]
   if unscored:
     why.append(f"{len(unscored)} seed(s) without an evaluation")
+  if diverged:
+    why.append(f"{len(diverged)} diverged seed(s) left out: {diverged_text(diverged)}")
   return {
       "task": cell.task,
       "algo": cell.algo,
@@ -539,6 +566,7 @@ def cell_results(cell: Cell, last_epochs: int = DEFAULT_LAST_EPOCHS, bootstrap: 
       "parts": dict(cell.parts),
       "seeds": int(scores.size),
       "seeds_expected": len(cell.expected_seeds | set(cell.seeds)),
+      "seeds_diverged": len(diverged),
       "seed_ids": seed_ids,
       "steps_min": lo_steps,
       "steps_max": hi_steps,
@@ -551,6 +579,7 @@ def cell_results(cell: Cell, last_epochs: int = DEFAULT_LAST_EPOCHS, bootstrap: 
       "iqm_lo": ci_lo,
       "iqm_hi": ci_hi,
       "scores": {s: scored[s] for s in seed_ids},
+      "diverged": diverged,
       "paper_mean": paper[0] if paper else math.nan,
       "paper_std": paper[1] if paper else math.nan,
       "paper_budget": paper_results.paper_budget(cell.task) if paper else None,
@@ -562,6 +591,11 @@ def cell_results(cell: Cell, last_epochs: int = DEFAULT_LAST_EPOCHS, bootstrap: 
 # ------------------------------------------------------------------------------------------------
 # Formatting
 # ------------------------------------------------------------------------------------------------
+
+
+def diverged_text(diverged: dict) -> str:
+  """{3: 12, 4: 20} -> "seed 3 (epoch 12), seed 4 (epoch 20)"."""
+  return ", ".join(f"seed {s} (epoch {e})" for s, e in diverged.items())
 
 
 def _num(x: float, like: float | None = None) -> str:
@@ -595,6 +629,7 @@ def iqm_text(point: float, lo: float, hi: float) -> str:
 
 
 INCOMPLETE_MARK = "†"
+DIVERGED_MARK = "‡"
 
 
 def _csv_value(v) -> Any:
@@ -614,8 +649,8 @@ def _write_csv(path: Path, columns: list[str], rows: list[dict]) -> None:
   atomic_write_text(path, out.getvalue())
 
 
-WIDE_FIELDS = ("mean", "std", "iqm", "iqm_lo", "iqm_hi", "seeds", "seeds_expected", "steps_min", "steps_max",
-               "budget", "complete", "status")
+WIDE_FIELDS = ("mean", "std", "iqm", "iqm_lo", "iqm_hi", "seeds", "seeds_expected", "seeds_diverged", "steps_min",
+               "steps_max", "budget", "complete", "status")
 
 
 def _column_groups(results: list[dict]) -> list[tuple[str, list[str]]]:
@@ -663,19 +698,21 @@ def write_tables(results: list[dict], out: Path, last_epochs: int, bootstrap: in
   _write_csv(paths["results_csv"], columns, rows)
 
   # --- cells.csv / scores.csv: long form
-  cell_cols = ["task", "algo", "label", "seeds", "seeds_expected", "seed_ids", "steps_min", "steps_max", "budget",
-               "complete", "status", "mean", "std", "iqm", "iqm_lo", "iqm_hi", "paper_mean", "paper_std",
-               "paper_budget", "sources"]
+  cell_cols = ["task", "algo", "label", "seeds", "seeds_expected", "seed_ids", "diverged_seeds", "steps_min",
+               "steps_max", "budget", "complete", "status", "mean", "std", "iqm", "iqm_lo", "iqm_hi", "paper_mean",
+               "paper_std", "paper_budget", "sources"]
   paths["cells_csv"] = out / "cells.csv"
   _write_csv(paths["cells_csv"], cell_cols,
              [r | {"seed_ids": " ".join(map(str, r["seed_ids"])), "sources": " ".join(r["sources"]),
-                   "paper_budget": r["paper_budget"] or ""} for r in results])
+                   "diverged_seeds": " ".join(map(str, r["diverged"])), "paper_budget": r["paper_budget"] or ""}
+              for r in results])
   score_rows = []
   for r in results:
     for s, (score, used) in r["scores"].items():
-      score_rows.append({"task": r["task"], "label": r["label"], "seed": s, "score": score, "evals_used": used})
+      score_rows.append({"task": r["task"], "label": r["label"], "seed": s, "score": score, "evals_used": used,
+                         "diverged": "" if s not in r["diverged"] else r["diverged"][s]})
   paths["scores_csv"] = out / "scores.csv"
-  _write_csv(paths["scores_csv"], ["task", "label", "seed", "score", "evals_used"], score_rows)
+  _write_csv(paths["scores_csv"], ["task", "label", "seed", "score", "evals_used", "diverged"], score_rows)
 
   # --- results.md
   header = ["task", "paper budget"]
@@ -694,10 +731,12 @@ def write_tables(results: list[dict], out: Path, last_epochs: int, bootstrap: in
         if r is None:
           cells += ["—", "—", "—"]
           continue
-        mark = "" if r["complete"] else f" {INCOMPLETE_MARK}"
+        mark = ("" if r["complete"] else f" {INCOMPLETE_MARK}") + (f" {DIVERGED_MARK}" if r["diverged"] else "")
         lo, hi = r["steps_min"], r["steps_max"]
         steps = _steps_text(lo) if lo == hi else f"{_steps_text(lo)}–{_steps_text(hi)}"
         where = f"{r['seeds']}/{r['seeds_expected']} seeds, {steps} of {_steps_text(r['budget'])}"
+        if r["diverged"]:
+          where += f" ({len(r['diverged'])} diverged, left out)"
         if not r["complete"]:
           where += " (incomplete)"
         cells += [mean_std_text(r["mean"], r["std"]) + mark, iqm_text(r["iqm"], r["iqm_lo"], r["iqm_hi"]) + mark,
@@ -719,6 +758,7 @@ def write_tables(results: list[dict], out: Path, last_epochs: int, bootstrap: in
       f"the configured budget.",
       f"{INCOMPLETE_MARK} incomplete: fewer steps than the configured budget or fewer seeds than configured; "
       f"these are not final results.",
+      f"{DIVERGED_MARK} diverged seeds: {DIVERGED_RULE} (under \"Diverged seeds\").",
       f"{paper_label}: {paper_results.SOURCE}; the paper's tasks differ from these Brax MJX tasks "
       f"(observations, dynamics), so absolute values compare only loosely.",
   ]
@@ -738,6 +778,10 @@ def write_tables(results: list[dict], out: Path, last_epochs: int, bootstrap: in
   if incomplete:
     lines += ["", "## Incomplete cells", ""]
     lines += [f"- {r['task']} / {r['label']}: {r['status']}" for r in incomplete]
+  diverged = [r for r in results if r["diverged"]]
+  if diverged:
+    lines += ["", "## Diverged seeds", "", f"Rule: {DIVERGED_RULE}.", ""]
+    lines += [f"- {r['task']} / {r['label']}: {diverged_text(r['diverged'])}" for r in diverged]
   notes = [(r, n) for r in results for n in r["notes"]]
   if notes:
     lines += ["", "## Notes", ""] + [f"- {r['task']} / {r['label']}: {n}" for r, n in notes]
@@ -752,9 +796,10 @@ def write_tables(results: list[dict], out: Path, last_epochs: int, bootstrap: in
 
 
 def curve(cell: Cell) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-  """(env steps, mean, std, seeds counted) of the eval return over the cell's seeds, at every env
-  step where any seed has an evaluation (std with ddof=1; 0 where one seed has a value)."""
-  seeds = [d for d in cell.seeds.values() if d.eval_steps.size]
+  """(env steps, mean, std, seeds counted) of the eval return over the cell's seeds (diverged ones
+  left out), at every env step where any seed has an evaluation (std with ddof=1; 0 where one seed
+  has a value)."""
+  seeds = [d for d in cell.seeds.values() if d.eval_steps.size and d.diverged_epoch is None]
   if not seeds:
     z = np.zeros(0)
     return z, z, z, z
@@ -789,7 +834,8 @@ def plot_task(task: str, cells: list[Cell], results: dict[str, dict], path: Path
   for i, cell in enumerate(cells):
     color = colors(i % colors.N)
     steps, mean, std, _ = curve(cell)
-    label = f"{cell.label} (n={len(cell.seeds)})"
+    diverged = sum(d.diverged_epoch is not None for d in cell.seeds.values())
+    label = f"{cell.label} (n={len(cell.seeds) - diverged}{f', {diverged} diverged left out' if diverged else ''})"
     if not cell.complete:
       label += f" {INCOMPLETE_MARK} {results[cell.label]['status']}"
     if steps.size:
@@ -868,6 +914,8 @@ def report(run_dir: str | os.PathLike, out_dir: str | os.PathLike | None = None,
   lines = [f"report of {run_dir}: {len(cells)} cell(s) over {len(tasks)} task(s), "
            f"{len(cells) - len(incomplete)} complete, {len(incomplete)} incomplete"]
   lines += [f"  incomplete: {x}" for x in incomplete]
+  lines += [f"  diverged, left out: {r['task']} / {r['label']}: {diverged_text(r['diverged'])}"
+            for r in results if r["diverged"]]
   lines += [f"  {paths['results_md']}", f"  {paths['results_csv']}", f"  {paths['cells_csv']}",
             f"  {paths['scores_csv']}", f"  {paths['orderings_csv']}"]
   lines += [f"  {p}" for p in plot_paths.values()]
@@ -897,6 +945,6 @@ def run(ns) -> int:
                     iqm_method=getattr(ns, "iqm_method", "trim"), plots=not getattr(ns, "no_plots", False))
   except (FileNotFoundError, ValueError) as e:
     print(f"mqes-jax report: error: {e}", file=sys.stderr)
-    return 1
+    return 2
   print(result["summary"])
   return 0

@@ -23,7 +23,8 @@ import numpy as np
 
 from mqes_jax import replay_buffer, run_folder
 from mqes_jax.atomic_files import atomic_write_text, remove_stale_temporaries
-from mqes_jax.config import TrainConfig
+from mqes_jax.config import TrainConfig, config_from_flat
+from mqes_jax.errors import UserError
 from mqes_jax.train import NONFINITE_COUNTS, Trainer, make_trainer
 
 LEADING_COLUMNS = ("seed", "epoch", "env_steps", "eval_return", "train_return")
@@ -83,6 +84,11 @@ def grid_members(config: TrainConfig, grid: Sequence[dict] | None = None) -> lis
       if name not in valid and name not in (GRID_ALGO, GRID_TASK):
         raise ValueError(f"grid field {name!r} is not a traced hyperparameter; valid: "
                          f"{', '.join([*valid, GRID_ALGO, GRID_TASK])}")
+  for point in grid or []:  # every grid value in its field's range, as a config's
+    try:
+      config_from_flat({k: v for k, v in point.items() if k in valid}, config).validate()
+    except ValueError as e:
+      raise UserError(f"grid point {json.dumps(point)}: {e}") from None
   names = behaviour_algos(grid)
   if names:
     check_behaviour_algos(config.algo, names)

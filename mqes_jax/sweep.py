@@ -47,6 +47,7 @@ from typing import Any
 from mqes_jax.algorithms import check_algo_name
 from mqes_jax.config import TrainConfig, config_from_flat
 from mqes_jax.envs import check_task_name
+from mqes_jax.errors import UserError
 
 HELP = "run a sweep of tasks x algorithms x seeds (x grid) from a TOML file; rerun to resume"
 
@@ -79,7 +80,11 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
   try:
     spec = tomllib.loads(path.read_text())
   except FileNotFoundError:
-    raise ValueError(f"sweep file {str(path)!r} does not exist") from None
+    raise UserError(f"sweep file {str(path)!r} does not exist") from None
+  except tomllib.TOMLDecodeError as e:
+    raise UserError(f"{path}: not valid TOML: {e}") from None
+  except (OSError, UnicodeDecodeError) as e:  # a folder, no permission, not text
+    raise UserError(f"sweep file {str(path)!r} cannot be read: {getattr(e, 'strerror', None) or e}") from None
   overrides = dict(overrides or {})
   unknown = sorted(set(spec) - TOP_KEYS)
   if unknown:
@@ -133,7 +138,10 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
     flat |= {"task": task, "algo": group[0], "seeds": spec.get("seeds", 5), "seed": spec.get("seed", 0)}
     if "steps" in overrides and overrides["steps"] is not None:
       flat["steps"] = overrides["steps"]
-    return config_from_flat(flat).validate()
+    try:
+      return config_from_flat(flat).validate()
+    except ValueError as e:
+      raise UserError(f"{path}: cell {task}/{'+'.join(group)}: {e}") from None
 
   def program_key(task):
     # share_programs: a task and its sparse variant (same base) with the same settings share a program
@@ -156,7 +164,10 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
     cells.append(Cell("+".join(task_group), "+".join(group), config, cell_grid))
   for cell in cells:  # checked here, before anything compiles
     if cell.grid:
-      grid_members(cell.config, cell.grid)
+      try:
+        grid_members(cell.config, cell.grid)
+      except ValueError as e:
+        raise UserError(f"{path}: cell {cell.name}: {e}") from None
   return Sweep(name=name, out=Path(spec.get("out", f"runs/{name}")), cells=tuple(cells))
 
 
@@ -172,18 +183,35 @@ def check_devices(sweep: Sweep) -> None:
       seed_mesh(len(grid_members(cell.config, list(cell.grid) or None)), log=lambda _: None)
 
 
+def check_cell_folders(sweep: Sweep) -> None:
+  """Refuses (``UserError``) a sweep any of whose cell folders holds a run with other settings,
+  naming each cell and difference, before the first cell compiles."""
+  from mqes_jax.runner import folder_conflict
+
+  conflicts = [why for cell in sweep.cells
+               if (why := folder_conflict(cell.config, sweep.out / cell.task / cell.algo, list(cell.grid) or None))]
+  if conflicts:
+    raise UserError(f"{len(conflicts)} of {len(sweep.cells)} cell folder(s) cannot take this sweep's cells: "
+                    f"{'; '.join(conflicts)}; rerun with their settings to resume them, pass --overwrite to move "
+                    f"them aside and start those cells afresh, or choose another --out")
+
+
 def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s: float | None = 300.0,
-              stop_at: float | None = None) -> dict:
+              stop_at: float | None = None, overwrite: bool = False) -> dict:
   """Runs the cells in order (finished ones are skipped, interrupted ones resume). ``stop_at``: a
   wall-clock deadline (``time.time()``); cells stop checkpointed before it, later cells wait. A cell
   is not started once its compile, assumed as long as the last compile, would end past it (a
-  compile cut at the deadline is lost device time)."""
+  compile cut at the deadline is lost device time). Each cell's folder is owned as a run's
+  (``train_run``): one with other settings is refused, all cells checked first, unless
+  ``overwrite`` (it is moved aside)."""
   import jax
 
   from mqes_jax.report import report
   from mqes_jax.runner import agreed, train_run
 
   check_devices(sweep)
+  if not overwrite:
+    check_cell_folders(sweep)
   sweep.out.mkdir(parents=True, exist_ok=True)
   t0 = time.perf_counter()
   steps_done = 0
@@ -199,7 +227,8 @@ def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s
     log(f"[{i + 1}/{len(sweep.cells)}] {cell.name}: {cell.config.seeds} seeds x {max(1, len(cell.grid))} grid "
         f"points x {cell.config.steps:,} steps")
     result = train_run(cell.config, sweep.out / cell.task / cell.algo, progress=progress, log=log,
-                       grid=list(cell.grid) or None, checkpoint_every_s=checkpoint_every_s, stop_at=stop_at)
+                       grid=list(cell.grid) or None, checkpoint_every_s=checkpoint_every_s, stop_at=stop_at,
+                       overwrite=overwrite)
     summaries.append(result["summary"])
     # Only the steps this call ran count toward the rate; those done before it (all of a finished
     # cell's, a resumed cell's first epochs) are not left to do.
@@ -243,6 +272,9 @@ def add_arguments(parser) -> None:
                            "e.g. --set overlap_evaluation=true")
   parser.add_argument("--stop-after", type=float, default=None, metavar="SECONDS",
                       help="stop cleanly, checkpointed, before this many seconds from now (rerun to resume)")
+  parser.add_argument("--overwrite", action="store_true",
+                      help="cell folders holding runs with other settings are moved aside (to CELL/.replaced/N) "
+                           "and those cells start afresh; without it the sweep is refused before any compile")
   parser.add_argument("--no-progress", action="store_true")
 
 
@@ -278,6 +310,6 @@ def run(ns) -> int:
     return 2
   stop_at = None if ns.stop_after is None else time.time() + ns.stop_after
   result = run_sweep(sweep, progress=not ns.no_progress, log=lambda m: print(m, file=sys.stderr),
-                     checkpoint_every_s=ns.checkpoint_every, stop_at=stop_at)
+                     checkpoint_every_s=ns.checkpoint_every, stop_at=stop_at, overwrite=ns.overwrite)
   print(json.dumps({"out": result["out"], "cells": result["cells"], "finished": result["finished"]}))
   return 0

@@ -316,7 +316,7 @@ def test_cli_plugin(sweep, tmp_path, capsys):
   assert "results.md" in out and (tmp_path / "cli" / "results.csv").exists()
   assert parser.parse_args([str(root)]).last_epochs == rp.DEFAULT_LAST_EPOCHS
   assert isinstance(rp.HELP, str) and "\n" not in rp.HELP
-  assert rp.run(parser.parse_args([str(tmp_path / "empty_nothing")])) == 1
+  assert rp.run(parser.parse_args([str(tmp_path / "empty_nothing")])) == 2
 
 
 def test_hyper_columns_and_runs_without_metrics(tmp_path):
