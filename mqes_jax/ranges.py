@@ -74,6 +74,8 @@ class Range:
 
   def _accepts_one(self, value) -> bool:
     if self.kind == "named":
+      if not isinstance(value, str):
+        return False
       try:
         self.check(value)
       except ValueError:
@@ -83,14 +85,15 @@ class Range:
       return isinstance(value, (bool, np.bool_))
     if self.kind == "choice":
       return isinstance(value, str) and value in self.choices
-    if isinstance(value, (bool, np.bool_, str)) or value is None:
+    if isinstance(value, (bool, np.bool_)):
       return False
     if self.kind == "integer" and not isinstance(value, (int, np.integer)):
       return False
-    try:
-      x = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
+    # a number, or an array of them (a grid's stacked values); not a list, text or None
+    dtype = getattr(value, "dtype", None) if not isinstance(value, (int, float)) else np.dtype(float)
+    if dtype is None or np.dtype(dtype).kind not in "iuf":
       return False
+    x = np.asarray(value, dtype=np.float64)
     ok = np.isfinite(x)
     if self.low is not None:
       ok &= (x > self.low) if self.low_open else (x >= self.low)

@@ -1,0 +1,528 @@
+"""Trustworthy runs: settings range-checked before compiling, run folders owned, damaged or cut
+checkpoints survived, divergence detected and reported, and user errors told in one line."""
+
+import contextlib
+import csv
+import dataclasses
+import io
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+from unittest import mock
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from mqes_jax import checkpoint, cli, run_folder
+from mqes_jax import report as rp
+from mqes_jax.algorithms import ALGORITHMS
+from mqes_jax.config import LearningHyperparams, TrainConfig, config_from_flat, flat_field_names
+from mqes_jax.envs import task_names
+from mqes_jax.errors import UserError
+from mqes_jax.exploration import ExplorationSettings
+from mqes_jax.ranges import field_ranges
+from mqes_jax.runner import grid_members, train_run
+
+# As tests/test_sweep.py's CFG, so that the two files share compiled programs in the cache.
+CFG = TrainConfig(task="point_mass", algo="sac", steps=900, warmup_steps=200, hidden_sizes=(16, 16),
+                  batch_size=32, epochs_per_chunk=3, seeds=4)
+CFG_FLAGS = ["--task", "point_mass", "--algo", "sac", "--steps", "900", "--warmup-steps", "200",
+             "--hidden-sizes", "16,16", "--batch-size", "32", "--epochs-per-chunk", "3", "--seeds", "4"]
+GROUPS = (TrainConfig, LearningHyperparams, ExplorationSettings)
+
+
+def _mqes(*args, env, timeout=600):
+  return subprocess.run([sys.executable, "-m", "mqes_jax.cli", *args], capture_output=True, text=True,
+                        timeout=timeout, env=env)
+
+
+def _one_line_error(done, command="train") -> str:
+  """The stderr of a refused command: exit code 2, no traceback, its last line the error."""
+  assert done.returncode == 2, done.stderr[-3000:]
+  assert "Traceback" not in done.stderr, done.stderr[-3000:]
+  last = done.stderr.strip().splitlines()[-1]
+  assert last.startswith(f"mqes-jax {command}: error: "), done.stderr[-3000:]
+  return last
+
+
+# ------------------------------------------------------------------------------------------------
+# Ranges: every setting, before compiling
+# ------------------------------------------------------------------------------------------------
+
+
+def test_every_setting_declares_its_range_and_help_shows_it():
+  for cls in GROUPS:  # a new field must declare one too
+    missing = {f.name for f in dataclasses.fields(cls)} - {"learning", "exploration"} - set(field_ranges(cls))
+    assert not missing, f"{cls.__name__} fields without a Range in their annotation: {missing}"
+  parser = cli.build_parser()
+  train = parser._subparsers._group_actions[0].choices["train"]
+  text = " ".join(train.format_help().split())
+  assert "Discount factor. (valid: a number in (0, 1]; default: 0.99)" in text
+  assert "(valid: a finite number > 0; default: 0.0003)" in text
+  assert "(valid: a non-empty list of integers >= 1; default: (256, 256))" in text
+  assert "(valid: one of 'gaussian', 'quantile'; default: gaussian)" in text
+
+
+def _bad_values(r):
+  """Values outside Range ``r``, of the types a TOML file or a Python caller could give."""
+  junk = st.sampled_from(["", "abc", [1], {"a": 1}])
+  if r.elements:
+    return st.sampled_from([(), (0,), (16, -1), (2.5,), ("a",), "16"])
+  if r.kind in ("integer", "number"):
+    options = [junk, st.just(True)] + ([st.just(None)] if not r.optional else [])
+    if r.kind == "integer":
+      options.append(st.just(2.5))
+      if r.low is not None:
+        options.append(st.integers(max_value=int(r.low) - 1))
+    else:
+      options.append(st.sampled_from([math.nan, math.inf, -math.inf]))
+      if r.low is not None:
+        options.append(st.floats(max_value=r.low, exclude_max=not r.low_open, allow_nan=False, allow_infinity=False))
+      if r.high is not None:
+        options.append(st.floats(min_value=r.high, exclude_min=not r.high_open, allow_nan=False,
+                                 allow_infinity=False))
+    return st.one_of(*options)
+  if r.kind == "boolean":
+    return st.sampled_from([0, 1, "yes", None, 1.0])
+  return st.one_of(junk, st.text(min_size=1, max_size=8).filter(lambda t: not r.accepts(t)))
+
+
+def _good_values(r):
+  if r.elements:
+    return st.lists(st.integers(1, 512), min_size=1, max_size=3).map(tuple)
+  if r.kind == "boolean":
+    return st.booleans()
+  if r.kind == "choice":
+    return st.sampled_from(r.choices)
+  if r.kind == "integer":
+    out = st.integers(min_value=int(r.low) if r.low is not None else -10**6, max_value=10**6)
+  else:
+    out = st.floats(min_value=r.low, max_value=r.high, exclude_min=r.low_open, exclude_max=r.high_open,
+                    allow_nan=False, allow_infinity=False)
+  return st.one_of(st.none(), out) if r.optional else out
+
+
+# Fields bound by rules between fields (multiples, the physics' task): drawn together when valid.
+COUPLED = {"task", "algo", "steps", "steps_per_epoch", "num_envs", "episode_length", "warmup_steps",
+           "overlap_evaluation", "physics_iterations", "physics_ls_iterations"}
+
+
+@st.composite
+def _coupled_valid(draw):
+  num_envs = draw(st.integers(1, 4))
+  steps_per_epoch = num_envs * draw(st.integers(1, 50))
+  steps = steps_per_epoch * draw(st.integers(1, 20))
+  overlap = draw(st.booleans())
+  return {"task": draw(st.sampled_from(task_names())), "algo": draw(st.sampled_from(list(ALGORITHMS))),
+          "num_envs": num_envs, "steps_per_epoch": steps_per_epoch, "steps": steps,
+          "warmup_steps": draw(st.one_of(st.none(), st.integers(0, steps))), "overlap_evaluation": overlap,
+          "episode_length": draw(st.integers(1, steps_per_epoch // num_envs if overlap else 1000)),
+          "physics_iterations": None, "physics_ls_iterations": None}
+
+
+@st.composite
+def drawn_settings(draw):
+  """(flat settings, names of the fields given an out-of-range value)."""
+  ranges = {name: r for cls in GROUPS for name, r in field_ranges(cls).items()}
+  flat = draw(_coupled_valid())
+  bad = set()
+  for name, r in ranges.items():
+    choice = draw(st.sampled_from(["default", "good", "bad"] if name not in COUPLED else ["good", "bad"]))
+    if choice == "bad" and draw(st.integers(0, 3)) == 0:  # few bad fields at a time, often none
+      flat[name] = draw(_bad_values(r))
+      bad.add(name)
+    elif choice == "good" and name not in COUPLED:
+      flat[name] = draw(_good_values(r))
+  return flat, bad
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(drawn_settings())
+def test_drawn_settings_are_accepted_or_refused_naming_each_bad_field(drawn):
+  flat, bad = drawn
+  with mock.patch("mqes_jax.train.make_trainer", side_effect=AssertionError("compiled")):
+    try:
+      config = config_from_flat(flat).validate()
+    except UserError as e:
+      assert bad, f"valid settings refused: {e}"
+      message = str(e)
+      assert "\n" not in message
+      for name in bad:
+        assert f"{name} must be" in message or f"{name}: " in message, (name, message)
+      return
+  assert not bad, f"accepted out-of-range {sorted(bad)}: {[flat[n] for n in bad]}"
+  where = flat_field_names()
+  for name, value in flat.items():
+    group = config if where[name] == "run" else getattr(config, where[name])
+    assert getattr(group, name) == value
+
+
+_CLI_FIELDS = ("gamma", "tau", "learning_rate", "huber_kappa", "initial_alpha", "beta", "exploration_ratio",
+               "normaliser_c", "steps", "seeds", "batch_size", "num_quantiles", "eval_episodes", "num_samples")
+
+
+@st.composite
+def drawn_flags(draw):
+  """(argv of `mqes-jax train`, fields given an out-of-range value): numbers as a user types them."""
+  ranges = {name: r for cls in GROUPS for name, r in field_ranges(cls).items()}
+  argv, bad = [], set()
+  for name in draw(st.lists(st.sampled_from(_CLI_FIELDS), unique=True, max_size=4)):
+    r = ranges[name]
+    if r.kind == "integer":
+      value = draw(st.integers(-5, 3))
+      ok = value >= r.low
+    else:
+      value = draw(st.one_of(st.sampled_from([math.nan, math.inf, -math.inf, 0.0, 1.0, 1.5, -0.1]),
+                             st.floats(-2, 2)))
+      ok = r.accepts(value)
+    if name == "steps" and ok:
+      value = 100 * value  # a multiple of steps_per_epoch: the rule between fields holds
+    argv.append(f"--{name.replace('_', '-')}={value!r}")  # "=": "-inf" is not read as a flag
+    bad |= set() if ok else {name}
+  return argv, bad
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(drawn_flags())
+def test_command_line_settings_are_checked_before_compiling(drawn):
+  argv, bad = drawn
+  calls, err = [], io.StringIO()
+  with mock.patch("mqes_jax.runner.train_run", side_effect=lambda c, *a, **k: calls.append(c) or {"summary": {}}), \
+       contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+    code = cli.main(["train", *argv, "--out", "/nonexistent/run"])
+  if bad:
+    line = err.getvalue().strip().splitlines()[-1]
+    assert code == 2 and not calls and line.startswith("mqes-jax train: error: ")
+    assert all(f"{name} must be" in line for name in bad), (bad, line)
+  else:
+    assert code == 0 and len(calls) == 1, err.getvalue()
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.sampled_from(sorted(n for cls in GROUPS[1:] for n in field_ranges(cls)
+                              if n in ("gamma", "tau", "learning_rate", "beta", "exploration_ratio", "normaliser_c"))),
+       st.floats(allow_nan=True, allow_infinity=True))
+def test_every_grid_value_is_range_checked(name, value):
+  config = dataclasses.replace(CFG, algo="mqes_g")
+  r = {n: r for cls in GROUPS for n, r in field_ranges(cls).items()}[name]
+  grid = [{name: 0.5}, {name: value}]
+  if r.accepts(value):
+    assert len(grid_members(config, grid)) == 2 * config.seeds
+  else:
+    with pytest.raises(UserError, match=f"grid point .*{name} must be"):
+      grid_members(config, grid)
+
+
+def test_sweep_files_are_range_checked_and_name_the_file(tmp_path):
+  from mqes_jax.sweep import load_sweep
+
+  f = tmp_path / "bad.toml"
+  f.write_text('tasks = ["point_mass"]\nalgos = ["sac"]\n[config]\nlearning_rate = nan\n')
+  with pytest.raises(UserError, match=f"{f}: cell point_mass/sac: learning_rate must be a finite number > 0, got nan"):
+    load_sweep(f)
+  f.write_text('tasks = ["point_mass"]\nalgos = ["mqes_g"]\n[grid]\ngamma = [0.9, 1.5]\n')
+  with pytest.raises(UserError, match=f"{f}: cell point_mass/mqes_g: grid point .*gamma must be a number in"):
+    load_sweep(f)
+  f.write_text('tasks = ["point_mass"\nalgos = ["sac"]\n')
+  with pytest.raises(UserError, match=f"{f}: not valid TOML: "):
+    load_sweep(f)
+
+
+# ------------------------------------------------------------------------------------------------
+# One-line errors (subprocesses: what a user sees)
+# ------------------------------------------------------------------------------------------------
+
+
+def test_user_errors_are_one_line_with_exit_code_2(tmp_path, subprocess_env):
+  env = subprocess_env()
+  a_file = tmp_path / "a_file"
+  a_file.write_text("not a folder")
+  bad_toml = tmp_path / "bad.toml"
+  bad_toml.write_text('tasks = ["point_mass"\nalgos = ["sac"]\n')
+  grid_toml = tmp_path / "grid.toml"
+  grid_toml.write_text('tasks = ["point_mass"]\nalgos = ["mqes_g"]\n[grid]\ngamma = [0.9, 1.5]\n')
+  cases = [
+      (["train", "--gamma", "1.5", "--out", str(tmp_path / "r1")], "gamma must be a number in (0, 1], got 1.5"),
+      (["train", "--learning-rate", "nan", "--out", str(tmp_path / "r2")],
+       "learning_rate must be a finite number > 0, got nan"),
+      (["train", "--out", str(a_file)], f"{a_file} exists and is not a folder"),
+      (["sweep", str(bad_toml), "--out", str(tmp_path / "s")], f"{bad_toml}: not valid TOML: "),
+      (["sweep", str(grid_toml), "--out", str(tmp_path / "s")], f"{grid_toml}: cell point_mass/mqes_g: grid point"),
+      (["report", str(tmp_path / "nothing_here")], "no run"),
+  ]
+  for argv, expected in cases:
+    line = _one_line_error(_mqes(*argv, env=env), argv[0])
+    assert expected in line, (argv, line)
+  assert not (tmp_path / "r1").exists() and not (tmp_path / "r2").exists()  # refused before any work
+
+
+def test_internal_errors_keep_their_traceback(monkeypatch):
+  import mqes_jax.runner as runner
+
+  def broken(*a, **k):
+    raise ZeroDivisionError("a bug")
+
+  monkeypatch.setattr(runner, "train_run", broken)
+  with pytest.raises(ZeroDivisionError):  # not turned into a one-line exit code 2
+    cli.main(["train", "--task", "point_mass", "--out", "/nonexistent/run"])
+
+
+# ------------------------------------------------------------------------------------------------
+# Run folders: owned by one run and one process
+# ------------------------------------------------------------------------------------------------
+
+
+def _snapshot(folder: Path) -> dict[str, bytes]:
+  return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
+          if p.is_file() and p.name != run_folder.LOCK}
+
+
+def test_rerun_with_other_settings_is_refused_and_overwrite_moves_the_run_aside(tmp_path, subprocess_env):
+  env, out = subprocess_env(), tmp_path / "run"
+  first = _mqes("train", *CFG_FLAGS, "--out", str(out), "--no-progress", env=env)
+  assert first.returncode == 0, first.stderr[-3000:]
+  before = _snapshot(out)
+  assert "config.json" in before and "summary.json" in before
+
+  refused = _mqes("train", *CFG_FLAGS, "--learning-rate", "0.001", "--steps", "600", "--out", str(out), env=env)
+  line = _one_line_error(refused)
+  assert f"{out} holds a run with other settings (steps: 900 -> 600; learning_rate: 0.0003 -> 0.001)" in line
+  assert "--overwrite" in line and "compiled" not in refused.stderr
+  assert _snapshot(out) == before  # nothing of the finished run was touched
+
+  again = _mqes("train", *CFG_FLAGS, "--learning-rate", "0.001", "--out", str(out), "--overwrite", "--no-progress",
+                env=env)
+  assert again.returncode == 0, again.stderr[-3000:]
+  assert f"moved the earlier run to {out / '.replaced' / '1'}" in again.stderr
+  assert _snapshot(out / ".replaced" / "1") == before  # moved, byte for byte
+  assert json.loads((out / "config.json").read_text())["learning"]["learning_rate"] == 0.001
+  # the report sees the new run only: the moved one is hidden
+  assert [Path(p) for p in rp.load_cells(out)[0].sources] == [out]
+
+
+def test_a_second_process_is_refused_and_a_killed_holders_lock_does_not_block(tmp_path, subprocess_env):
+  env, out = subprocess_env(), tmp_path / "run"
+  out.mkdir()
+  holder = subprocess.Popen(
+      [sys.executable, "-c", textwrap.dedent(f"""
+          import time
+          from pathlib import Path
+          from mqes_jax import run_folder
+          with run_folder.lock(Path({str(out)!r})):
+            print("locked", flush=True)
+            time.sleep(600)
+          """)], stdout=subprocess.PIPE, text=True, env=env)
+  try:
+    assert holder.stdout.readline().strip() == "locked"
+    line = _one_line_error(_mqes("train", *CFG_FLAGS, "--out", str(out), env=env))
+    assert f"{out} is in use by another process (pid {holder.pid})" in line
+  finally:
+    holder.send_signal(signal.SIGKILL)  # no chance to clean up: its lock file stays behind
+    holder.wait()
+  assert (out / run_folder.LOCK).read_text().strip() == str(holder.pid)
+  with run_folder.lock(out):  # the kernel dropped the dead holder's lock
+    with pytest.raises(UserError, match="in use by another process"):  # and it excludes others
+      with run_folder.lock(out):
+        pass
+
+
+def test_sweep_cells_holding_other_settings_are_refused_before_compiling(tmp_path, subprocess_env):
+  spec = tmp_path / "s.toml"
+  spec.write_text('tasks = ["point_mass"]\nalgos = ["sac", "dsac"]\nseeds = 4\n[config]\nsteps = 900\n'
+                  'warmup_steps = 200\nhidden_sizes = [16, 16]\nbatch_size = 32\nepochs_per_chunk = 3\n')
+  out = tmp_path / "out"
+  cell = out / "point_mass" / "dsac"
+  cell.mkdir(parents=True)
+  old = dataclasses.replace(CFG, algo="dsac", steps=600).to_dict()
+  (cell / "config.json").write_text(json.dumps(old))
+  line = _one_line_error(_mqes("sweep", str(spec), "--out", str(out), env=subprocess_env()), "sweep")
+  assert f"1 of 2 cell folder(s) cannot take this sweep's cells: {cell} holds a run with other settings " \
+         f"(steps: 600 -> 900)" in line
+  assert not (out / "point_mass" / "sac").exists()  # refused before the first cell ran
+
+
+# ------------------------------------------------------------------------------------------------
+# Checkpoints: two kept, damage survived
+# ------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+  out = tmp_path_factory.mktemp("full")
+  train_run(CFG, out, progress=False)
+  return out
+
+
+def _data_file(run: Path, epoch: int) -> Path:
+  files = [p for p in (run / "checkpoints" / str(epoch) / "state").rglob("*") if p.is_file() and p.parent.name == "d"]
+  return max(files, key=lambda p: p.stat().st_size)  # the replay buffer's
+
+
+@pytest.mark.parametrize("damage", ["truncate", "flip"])
+def test_damaged_newest_checkpoint_falls_back_to_the_previous_one(damage, uninterrupted, tmp_path):
+  first = train_run(CFG, tmp_path, progress=False, max_chunks=2, checkpoint_every_s=0)
+  assert first["summary"] is None and checkpoint.all_epochs(tmp_path) == [3, 6]  # two kept
+  f = _data_file(tmp_path, 6)
+  data = bytearray(f.read_bytes())
+  if damage == "truncate":
+    data = data[: len(data) // 2]
+  else:  # a flipped byte reads back without an error from TensorStore: the digest catches it
+    data[len(data) // 2] ^= 0xFF
+  f.write_bytes(bytes(data))
+  logs = []
+  second = train_run(CFG, tmp_path, progress=False, log=logs.append)
+  said = [m for m in logs if "cannot be read" in m]
+  assert len(said) == 1 and "\n" not in said[0], logs
+  assert said[0].startswith(f"checkpoint {tmp_path / 'checkpoints' / '6'} cannot be read (")
+  assert said[0].endswith("trying the previous one (epoch 3)")
+  assert ("checksum" in said[0]) == (damage == "flip")
+  assert f"resuming {tmp_path} from epoch 3" in logs
+  assert second["summary"] is not None
+  assert (tmp_path / "metrics.csv").read_text() == (uninterrupted / "metrics.csv").read_text()
+  assert (tmp_path / checkpoint.UNREADABLE / "6").is_dir()  # set aside, not deleted
+
+
+def test_no_readable_checkpoint_is_refused_saying_how_to_start_afresh(uninterrupted, tmp_path, subprocess_env):
+  train_run(CFG, tmp_path, progress=False, max_chunks=2, checkpoint_every_s=0)
+  for epoch in (3, 6):
+    _data_file(tmp_path, epoch).write_bytes(b"")
+  line = _one_line_error(_mqes("train", *CFG_FLAGS, "--out", str(tmp_path), env=subprocess_env()))
+  assert f"no checkpoint in {tmp_path / 'checkpoints'} can be read (epoch 6: " in line
+  assert "; epoch 3: " in line and "pass --overwrite to move this run aside and start afresh" in line
+  assert checkpoint.all_epochs(tmp_path) == [3, 6]  # left for the user to decide
+
+
+_KILLED_IN_SAVE = """
+import os, sys
+from orbax.checkpoint._src.path import atomicity
+from mqes_jax.config import TrainConfig
+from mqes_jax.runner import train_run
+
+finalize = atomicity.AtomicRenameTemporaryPath.finalize
+
+async def killed_at_epoch_6(self):  # the data of epoch 6 is written; its rename never happens
+  if self.get_final().name == "6":
+    os._exit(9)
+  return await finalize(self)
+
+atomicity.AtomicRenameTemporaryPath.finalize = killed_at_epoch_6
+train_run(TrainConfig.from_dict(__import__("json").loads(sys.argv[1])), sys.argv[2], progress=False,
+          max_chunks=2, checkpoint_every_s=0)
+"""
+
+
+def test_a_write_killed_midway_leaves_the_previous_checkpoint_and_its_temporary_is_removed(
+    uninterrupted, tmp_path, subprocess_env):
+  done = subprocess.run([sys.executable, "-c", _KILLED_IN_SAVE, json.dumps(CFG.to_dict()), str(tmp_path)],
+                        capture_output=True, text=True, timeout=600, env=subprocess_env(devices=4))
+  assert done.returncode == 9, done.stderr[-3000:]
+  left = sorted(p.name for p in (tmp_path / "checkpoints").iterdir())
+  assert left[0] == "3" and len(left) == 2 and left[1].startswith("6.orbax-checkpoint-tmp"), left
+  logs = []
+  train_run(CFG, tmp_path, progress=False, log=logs.append)
+  assert f"resuming {tmp_path} from epoch 3" in logs
+  assert not any(".orbax-checkpoint-tmp" in p.name for p in (tmp_path / "checkpoints").iterdir())
+  assert (tmp_path / "metrics.csv").read_text() == (uninterrupted / "metrics.csv").read_text()
+
+
+# ------------------------------------------------------------------------------------------------
+# Divergence: counted per member, kept out of the buffer, warned, listed, reported
+# ------------------------------------------------------------------------------------------------
+
+
+def test_replay_buffer_leaves_out_rows_marked_invalid():
+  from mqes_jax import replay_buffer as rb
+
+  item = lambda v: {"obs": jnp.full((2,), v, jnp.float32), "r": jnp.asarray(v, jnp.float32)}
+  state = rb.init(item(0.0), capacity=4)
+  for v in (1.0, 2.0):
+    state = rb.add(state, item(v), rb.all_finite(item(v)))
+  kept = rb.add(state, item(jnp.nan), rb.all_finite(item(jnp.nan)))
+  assert not bool(rb.all_finite(item(jnp.nan))) and bool(rb.all_finite(item(3.0)))
+  jax.tree.map(np.testing.assert_array_equal, kept, state)  # as if never added
+  rows = jax.vmap(item)(jnp.array([3.0, np.inf, 4.0, 5.0]))
+  batched = rb.add_batch(state, rows, rb.all_finite(rows, batched=True))
+  one_by_one = state
+  for v in (3.0, 4.0, 5.0):
+    one_by_one = rb.add(one_by_one, item(v))
+  jax.tree.map(np.testing.assert_array_equal, batched, one_by_one)
+  assert int(batched.size) == 4 and np.isfinite(np.asarray(batched.data["obs"])).all()
+
+
+def test_non_finite_transitions_are_counted_and_not_stored():
+  # A member whose actor is NaN acts NaN: its environment's states and transitions are NaN.
+  cfg = dataclasses.replace(CFG, seeds=2, warmup_steps=100)
+  from mqes_jax.runner import member_inputs
+  from mqes_jax.train import make_trainer
+
+  trainer = make_trainer(cfg)
+  states = jax.jit(jax.vmap(trainer.init))(*member_inputs(cfg, grid_members(cfg)))
+  nan_actor = jax.tree.map(lambda a, b: jnp.stack([a[0], jnp.full_like(b[1], jnp.nan)]),
+                           states.actor_params, states.actor_params)
+  states = states.replace(actor_params=nan_actor)
+  run = jax.jit(lambda s, e: trainer.run_epochs(s, e, batched=True))
+  states, metrics = run(states, jnp.arange(2, dtype=jnp.int32))  # a warm-up epoch, then a learning one
+  np.testing.assert_array_equal(metrics["nonfinite_transitions"], [[0, cfg.steps_per_epoch]] * 2)
+  np.testing.assert_array_equal(metrics["nonfinite_updates"][:, 0], [0, 0])
+  assert metrics["nonfinite_updates"][1, 1] == cfg.steps_per_epoch  # its losses are NaN too
+  np.testing.assert_array_equal(states.buffer.size, [2 * cfg.steps_per_epoch, 0])
+  assert np.isfinite(np.asarray(states.buffer.data.obs)).all()
+
+
+def test_diverged_run_is_warned_listed_and_reported(tmp_path, subprocess_env):
+  out = tmp_path / "run"
+  done = _mqes("train", *CFG_FLAGS, "--learning-rate", "1e6", "--out", str(out), "--no-progress",
+               env=subprocess_env())
+  assert done.returncode == 0, done.stderr[-3000:]
+  with open(out / "metrics.csv") as f:
+    rows = list(csv.DictReader(f))
+  first = {}
+  for r in rows:
+    if int(r["nonfinite_updates"]) or int(r["nonfinite_transitions"]):
+      first.setdefault(int(r["seed"]), int(r["epoch"]))
+  assert first, "a learning rate of 1e6 should make the losses non-finite"
+  warnings = [l for l in done.stderr.splitlines() if l.startswith("warning: seed")]
+  for seed, epoch in first.items():  # one line per member, naming its seed and first epoch
+    assert len([l for l in warnings if l.startswith(f"warning: seed {seed} diverged at epoch {epoch}: ")]) == 1
+  assert len(warnings) == len(first), warnings
+  summary = json.loads((out / "summary.json").read_text())
+  assert {(d["seed"], d["epoch"]) for d in summary["diverged"]} == set(first.items())
+  result = rp.report(out, out / "report", bootstrap=10, plots=False)
+  md = (out / "report" / "results.md").read_text()
+  assert "## Diverged seeds" in md and rp.DIVERGED_MARK in md
+  for seed, epoch in first.items():
+    assert f"seed {seed} (epoch {epoch})" in md
+  assert result["cells"][0]["seeds"] == CFG.seeds - len(first)  # left out of the statistics
+
+
+def test_report_leaves_diverged_seeds_out_of_the_statistics_and_lists_them(tmp_path):
+  run = tmp_path / "run"
+  run.mkdir()
+  (run / "config.json").write_text(json.dumps(dataclasses.replace(CFG, seeds=5, steps=300).to_dict()))
+  scores = {0: 10.0, 1: 20.0, 2: 30.0, 3: 40.0, 4: 1e9}  # seed 4 "scores" 1e9 before its NaNs
+  lines = ["seed,epoch,env_steps,eval_return,nonfinite_transitions,nonfinite_updates,train_return"]
+  for epoch in (1, 2, 3):
+    for s, v in scores.items():
+      bad = s == 4 and epoch >= 2
+      lines.append(f"{s},{epoch},{100 * epoch},{'' if bad else v},0,{100 if bad else 0},1.0")
+  (run / "metrics.csv").write_text("\n".join(lines) + "\n")
+  result = rp.report(run, tmp_path / "rep", last_epochs=1, bootstrap=10, plots=False)
+  cell = result["cells"][0]
+  assert cell["diverged"] == {4: 2} and cell["seeds"] == 4 and cell["mean"] == pytest.approx(25.0)
+  assert "1 diverged seed(s) left out: seed 4 (epoch 2)" in cell["status"]
+  with open(tmp_path / "rep" / "scores.csv") as f:
+    marked = {r["seed"]: r["diverged"] for r in csv.DictReader(f)}
+  assert marked == {"0": "", "1": "", "2": "", "3": "", "4": "2"}
+  md = (tmp_path / "rep" / "results.md").read_text()
+  assert "4/5 seeds, 300 of 300 (1 diverged, left out)" in md and rp.DIVERGED_RULE in md
+  assert "diverged, left out: point_mass / sac: seed 4 (epoch 2)" in result["summary"]
