@@ -32,7 +32,8 @@ from mqes_jax.errors import UserError, one_line
 KEEP = 2
 """Checkpoints kept: the newest, and the one to fall back to when the newest cannot be read."""
 UNREADABLE = ".unreadable-checkpoints"
-"""Where unreadable checkpoints are set aside (in the run folder), so that saving goes on beside good ones."""
+"""Where unreadable checkpoints are set aside (in the run folder): new ones must not rank below
+them."""
 
 
 def _is_key(x) -> bool:
@@ -72,7 +73,8 @@ def acting_params(states) -> dict[str, Any]:
 def _manager(run_dir) -> ocp.CheckpointManager:
   return ocp.CheckpointManager(
       Path(run_dir).absolute() / "checkpoints",
-      options=ocp.CheckpointManagerOptions(max_to_keep=KEEP, create=True, cleanup_tmp_directories=True),
+      options=ocp.CheckpointManagerOptions(max_to_keep=KEEP, create=True,
+                                           cleanup_tmp_directories=True),
       item_names=("state", "params", "digest"),
   )
 
@@ -96,7 +98,8 @@ def _digests(flat: dict[str, jax.Array]) -> dict[str, jax.Array]:
   depend on the devices or the sharding."""
   def one(x):
     w = _words(x)
-    weights = jnp.arange(w.size, dtype=jnp.uint32).reshape(w.shape) * jnp.uint32(2654435761) + jnp.uint32(1)
+    index = jnp.arange(w.size, dtype=jnp.uint32).reshape(w.shape)
+    weights = index * jnp.uint32(2654435761) + jnp.uint32(1)
     return jnp.sum(w * weights, dtype=jnp.uint32)
 
   return {k: one(v) for k, v in flat.items()}
@@ -164,7 +167,8 @@ def _restore_item(run_dir, item: str, like, step: int | None):
     expected, found = restored["digest"][item], digest(restored[item])
     bad = [k for k in found if expected.get(k) != found[k]]
     if bad or set(expected) != set(found):
-      raise ValueError(f"{len(bad)} array(s) differ from their checksum, e.g. {(bad or ['a missing one'])[0]}")
+      example = (bad or ["a missing one"])[0]
+      raise ValueError(f"{len(bad)} array(s) differ from their checksum, e.g. {example}")
   return data_to_keys(restored[item], like), step
 
 
@@ -195,8 +199,9 @@ def restore_newest_readable(run_dir, like_states, log: Callable[[str], None] = p
     for bad in epochs[:i]:
       _set_aside(run_dir, bad)
     return states, epoch
-  raise UserError(f"no checkpoint in {Path(run_dir) / 'checkpoints'} can be read ({'; '.join(reasons)}); "
-                  f"pass --overwrite to move this run aside and start afresh")
+  raise UserError(f"no checkpoint in {Path(run_dir) / 'checkpoints'} can be read "
+                  f"({'; '.join(reasons)}); pass --overwrite to move this run aside and start "
+                  f"afresh")
 
 
 def _root_cause(e: BaseException) -> BaseException:

@@ -80,11 +80,12 @@ def _add_dataclass_flags(parser, cls, group_name: str | None = None):
       continue
     kind = hints[f.name]
     default = f.default if f.default is not dataclasses.MISSING else None
-    valid = ranges[f.name].describe() if f.name in ranges and ranges[f.name].kind != "named" else None
+    valid = ranges.get(f.name)  # names (tasks, algorithms) are listed by their own commands
+    valid = f"valid: {valid.describe()}; " if valid and valid.kind != "named" else ""
     group.add_argument(
         f"--{f.name.replace('_', '-')}", dest=f.name, default=argparse.SUPPRESS, metavar=f.name.upper(),
         type=_parser_of(kind),
-        help=_escape_percent(f"{docs.get(f.name, '')} ({f'valid: {valid}; ' if valid else ''}default: {default})"))
+        help=_escape_percent(f"{docs.get(f.name, '')} ({valid}default: {default})"))
 
 
 def _config_from_args(ns: argparse.Namespace):
@@ -115,8 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
   _add_dataclass_flags(train, ExplorationSettings, "exploration step (oac, doac, mqes_g, mqes_q)")
   train.add_argument("--out", default=None, help=f"output directory (default: {DEFAULT_OUT}/TASK-ALGO)")
   train.add_argument("--overwrite", action="store_true",
-                     help="if --out holds a run with other settings, move it aside (to OUT/.replaced/N) and "
-                          "start afresh; without it such a folder is refused")
+                     help="if --out holds a run with other settings, move it aside (to "
+                          "OUT/.replaced/N) and start afresh; without it such a folder is refused")
   train.add_argument("--no-progress", action="store_true", help="no progress bar")
 
   import importlib
@@ -145,8 +146,8 @@ def cmd_train(ns) -> int:
   out = ns.out or os.path.join(DEFAULT_OUT, f"{config.task}-{config.algo}")
   print(f"training {config.algo} on {config.task}: {config.seeds} seed(s) x {config.steps:,} steps -> {out}",
         file=sys.stderr)
-  result = train_run(config, out, progress=not ns.no_progress, log=lambda m: print(m, file=sys.stderr),
-                     overwrite=ns.overwrite)
+  result = train_run(config, out, progress=not ns.no_progress,
+                     log=lambda m: print(m, file=sys.stderr), overwrite=ns.overwrite)
   summary = result["summary"]
   print(f"results: {out}/metrics.csv (per-epoch metrics), {out}/config.json, {out}/summary.json",
         file=sys.stderr)

@@ -90,7 +90,7 @@ class Range:
     if self.kind == "integer" and not isinstance(value, (int, np.integer)):
       return False
     # a number, or an array of them (a grid's stacked values); not a list, text or None
-    dtype = getattr(value, "dtype", None) if not isinstance(value, (int, float)) else np.dtype(float)
+    dtype = np.dtype(float) if isinstance(value, (int, float)) else getattr(value, "dtype", None)
     if dtype is None or np.dtype(dtype).kind not in "iuf":
       return False
     x = np.asarray(value, dtype=np.float64)
@@ -146,7 +146,8 @@ def one_of(*choices: str) -> Range:
 
 
 def named(check: Callable[[Any], None], text: str) -> Range:
-  """A name from a registry (tasks, algorithms): ``check`` raises a ValueError listing the valid ones."""
+  """A name from a registry (tasks, algorithms); ``check`` raises a ValueError listing the valid
+  ones."""
   return Range("named", check=check, text=text)
 
 

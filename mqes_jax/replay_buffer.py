@@ -65,7 +65,8 @@ def add(state: BufferState, item: Any, valid=True) -> BufferState:
   index = state.insert_index
   added = 1
   if valid is not True:
-    current = jax.tree.map(lambda store: jax.lax.dynamic_index_in_dim(store, index, keepdims=False), state.data)
+    current = jax.tree.map(lambda store: jax.lax.dynamic_index_in_dim(store, index, keepdims=False),
+                           state.data)
     item = jax.tree.map(lambda x, old: jnp.where(valid, x, old), item, current)
     added = jnp.asarray(valid).astype(jnp.int32)
   data = jax.tree.map(
@@ -99,7 +100,8 @@ def add_batch(state: BufferState, items: Any, valid=True) -> BufferState:
     offsets = jnp.where(valid, kept - 1, capacity + offsets)
     added = kept[-1]
   rows = jnp.where(offsets < capacity, (state.insert_index + offsets) % capacity, offsets)
-  data = jax.tree.map(lambda store, x: store.at[rows].set(x, unique_indices=True, mode="drop"), state.data, items)
+  data = jax.tree.map(lambda store, x: store.at[rows].set(x, unique_indices=True, mode="drop"),
+                      state.data, items)
   return BufferState(
       data=data,
       insert_index=(state.insert_index + added) % capacity,

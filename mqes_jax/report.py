@@ -214,8 +214,8 @@ DIVERGENCE_COLUMNS = ("nonfinite_updates", "nonfinite_transitions")
 """metrics.csv columns counting an epoch's non-finite gradient steps and transitions (the runner's
 ``NONFINITE_COUNTS``, spelled here so that the report imports no JAX)."""
 
-DIVERGED_RULE = ("diverged seeds (a non-finite loss, Q-value or transition in metrics.csv) are left out of "
-                 "mean, std, IQM, orderings and curves, and listed")
+DIVERGED_RULE = ("diverged seeds (a non-finite loss, Q-value or transition in metrics.csv) are "
+                 "left out of mean, std, IQM, orderings and curves, and listed")
 
 
 @dataclasses.dataclass
@@ -437,7 +437,8 @@ def _run_units(run: Path, config: dict) -> list[tuple[dict, dict[Any, SeedData],
 def _diverged_epoch(rows: list[dict]) -> int | None:
   """The first epoch whose row counts a non-finite update or transition (None: none does)."""
   epochs = [int(_float(r.get("epoch"))) for r in rows
-            if any(_float(r.get(c)) > 0 for c in DIVERGENCE_COLUMNS) and math.isfinite(_float(r.get("epoch")))]
+            if any(_float(r.get(c)) > 0 for c in DIVERGENCE_COLUMNS)
+            and math.isfinite(_float(r.get("epoch")))]
   return min(epochs) if epochs else None
 
 
@@ -541,8 +542,10 @@ def cell_results(cell: Cell, last_epochs: int = DEFAULT_LAST_EPOCHS, bootstrap: 
                  seed: int = DEFAULT_SEED, iqm_method: str = "trim") -> dict[str, Any]:
   seed_ids = sorted(cell.seeds, key=lambda s: (str(type(s)), s))
   scored = {s: seed_score(cell.seeds[s], last_epochs) for s in seed_ids}
-  diverged = {s: cell.seeds[s].diverged_epoch for s in seed_ids if cell.seeds[s].diverged_epoch is not None}
-  scores = np.array([scored[s][0] for s in seed_ids if np.isfinite(scored[s][0]) and s not in diverged])
+  diverged = {s: cell.seeds[s].diverged_epoch for s in seed_ids
+              if cell.seeds[s].diverged_epoch is not None}
+  scores = np.array([scored[s][0] for s in seed_ids
+                     if np.isfinite(scored[s][0]) and s not in diverged])
   lo_steps, hi_steps = cell.steps_range
   point, ci_lo, ci_hi = iqm_ci(scores, reps=bootstrap, rng=_cell_rng(seed, cell), method=iqm_method)
   paper = paper_results.paper_value(cell.task, cell.algo)
@@ -649,8 +652,8 @@ def _write_csv(path: Path, columns: list[str], rows: list[dict]) -> None:
   atomic_write_text(path, out.getvalue())
 
 
-WIDE_FIELDS = ("mean", "std", "iqm", "iqm_lo", "iqm_hi", "seeds", "seeds_expected", "seeds_diverged", "steps_min",
-               "steps_max", "budget", "complete", "status")
+WIDE_FIELDS = ("mean", "std", "iqm", "iqm_lo", "iqm_hi", "seeds", "seeds_expected",
+               "seeds_diverged", "steps_min", "steps_max", "budget", "complete", "status")
 
 
 def _column_groups(results: list[dict]) -> list[tuple[str, list[str]]]:
@@ -698,21 +701,22 @@ def write_tables(results: list[dict], out: Path, last_epochs: int, bootstrap: in
   _write_csv(paths["results_csv"], columns, rows)
 
   # --- cells.csv / scores.csv: long form
-  cell_cols = ["task", "algo", "label", "seeds", "seeds_expected", "seed_ids", "diverged_seeds", "steps_min",
-               "steps_max", "budget", "complete", "status", "mean", "std", "iqm", "iqm_lo", "iqm_hi", "paper_mean",
-               "paper_std", "paper_budget", "sources"]
+  cell_cols = ["task", "algo", "label", "seeds", "seeds_expected", "seed_ids", "diverged_seeds",
+               "steps_min", "steps_max", "budget", "complete", "status", "mean", "std", "iqm",
+               "iqm_lo", "iqm_hi", "paper_mean", "paper_std", "paper_budget", "sources"]
   paths["cells_csv"] = out / "cells.csv"
   _write_csv(paths["cells_csv"], cell_cols,
              [r | {"seed_ids": " ".join(map(str, r["seed_ids"])), "sources": " ".join(r["sources"]),
-                   "diverged_seeds": " ".join(map(str, r["diverged"])), "paper_budget": r["paper_budget"] or ""}
-              for r in results])
+                   "diverged_seeds": " ".join(map(str, r["diverged"])),
+                   "paper_budget": r["paper_budget"] or ""} for r in results])
   score_rows = []
   for r in results:
     for s, (score, used) in r["scores"].items():
-      score_rows.append({"task": r["task"], "label": r["label"], "seed": s, "score": score, "evals_used": used,
-                         "diverged": "" if s not in r["diverged"] else r["diverged"][s]})
+      score_rows.append({"task": r["task"], "label": r["label"], "seed": s, "score": score,
+                         "evals_used": used, "diverged": r["diverged"].get(s, "")})
   paths["scores_csv"] = out / "scores.csv"
-  _write_csv(paths["scores_csv"], ["task", "label", "seed", "score", "evals_used", "diverged"], score_rows)
+  _write_csv(paths["scores_csv"], ["task", "label", "seed", "score", "evals_used", "diverged"],
+             score_rows)
 
   # --- results.md
   header = ["task", "paper budget"]
@@ -731,7 +735,8 @@ def write_tables(results: list[dict], out: Path, last_epochs: int, bootstrap: in
         if r is None:
           cells += ["—", "—", "—"]
           continue
-        mark = ("" if r["complete"] else f" {INCOMPLETE_MARK}") + (f" {DIVERGED_MARK}" if r["diverged"] else "")
+        mark = "" if r["complete"] else f" {INCOMPLETE_MARK}"
+        mark += f" {DIVERGED_MARK}" if r["diverged"] else ""
         lo, hi = r["steps_min"], r["steps_max"]
         steps = _steps_text(lo) if lo == hi else f"{_steps_text(lo)}–{_steps_text(hi)}"
         where = f"{r['seeds']}/{r['seeds_expected']} seeds, {steps} of {_steps_text(r['budget'])}"
@@ -835,7 +840,8 @@ def plot_task(task: str, cells: list[Cell], results: dict[str, dict], path: Path
     color = colors(i % colors.N)
     steps, mean, std, _ = curve(cell)
     diverged = sum(d.diverged_epoch is not None for d in cell.seeds.values())
-    label = f"{cell.label} (n={len(cell.seeds) - diverged}{f', {diverged} diverged left out' if diverged else ''})"
+    left_out = f", {diverged} diverged left out" if diverged else ""
+    label = f"{cell.label} (n={len(cell.seeds) - diverged}{left_out})"
     if not cell.complete:
       label += f" {INCOMPLETE_MARK} {results[cell.label]['status']}"
     if steps.size:

@@ -33,7 +33,8 @@ def make_folder(folder: Path) -> None:
   try:
     folder.mkdir(parents=True, exist_ok=True)
   except FileExistsError:
-    raise UserError(f"{folder} exists and is not a folder; give --out a folder for the run's files") from None
+    raise UserError(f"{folder} exists and is not a folder; give --out a folder for the run's "
+                    f"files") from None
   except OSError as e:  # e.g. a parent that is a file, or no permission
     raise UserError(f"cannot create the run folder {folder}: {e.strerror}") from None
 
@@ -51,8 +52,9 @@ def lock(folder: Path) -> Iterator[None]:
     if e.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
       raise
     holder = _read_pid(path)
-    raise UserError(f"{folder} is in use by another process{f' (pid {holder})' if holder else ''}: one "
-                    f"process writes a run folder at a time; wait for it to end, or choose another --out") from None
+    who = f" (pid {holder})" if holder else ""
+    raise UserError(f"{folder} is in use by another process{who}: one process writes a run folder "
+                    f"at a time; wait for it to end, or choose another --out") from None
   try:
     os.ftruncate(fd, 0)
     os.write(fd, f"{os.getpid()}\n".encode())
@@ -116,8 +118,8 @@ def conflict(folder: Path, record: dict[str, Any], defaults: dict[str, Any]) -> 
 
 
 def refusal(why: str) -> UserError:
-  return UserError(f"{why}; rerun with its settings to resume it, pass --overwrite to move it aside and "
-                   f"start afresh, or choose another --out")
+  return UserError(f"{why}; rerun with its settings to resume it, pass --overwrite to move it "
+                   f"aside and start afresh, or choose another --out")
 
 
 def move_aside(folder: Path) -> Path:

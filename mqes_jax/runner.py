@@ -286,14 +286,16 @@ def diverged_members(rows: Sequence[dict], members: Sequence[dict]) -> list[dict
     for k, v in counts.items():
       entry[k] += int(v) if isinstance(v, (int, float)) and v == v else 0
   order = [json.dumps(m) for m in members]
-  return sorted(found.values(), key=lambda e: order.index(json.dumps({k: e[k] for k in members[0]})))
+  return sorted(found.values(),
+                key=lambda e: order.index(json.dumps({k: e[k] for k in members[0]})))
 
 
 def divergence_warning(entry: dict) -> str:
   label = {k: v for k, v in entry.items() if k not in ("epoch", *NONFINITE_COUNTS)}
   return (f"warning: {member_name(label)} diverged at epoch {entry['epoch']}: "
           f"{entry['nonfinite_updates']} gradient step(s) with a non-finite loss or Q-value, "
-          f"{entry['nonfinite_transitions']} non-finite transition(s) left out of the replay buffer")
+          f"{entry['nonfinite_transitions']} non-finite transition(s) left out of the replay "
+          f"buffer")
 
 
 def _parse_cell(text: str):

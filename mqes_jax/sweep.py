@@ -84,7 +84,8 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
   except tomllib.TOMLDecodeError as e:
     raise UserError(f"{path}: not valid TOML: {e}") from None
   except (OSError, UnicodeDecodeError) as e:  # a folder, no permission, not text
-    raise UserError(f"sweep file {str(path)!r} cannot be read: {getattr(e, 'strerror', None) or e}") from None
+    why = getattr(e, "strerror", None) or e
+    raise UserError(f"sweep file {str(path)!r} cannot be read: {why}") from None
   overrides = dict(overrides or {})
   unknown = sorted(set(spec) - TOP_KEYS)
   if unknown:
@@ -188,12 +189,16 @@ def check_cell_folders(sweep: Sweep) -> None:
   naming each cell and difference, before the first cell compiles."""
   from mqes_jax.runner import folder_conflict
 
-  conflicts = [why for cell in sweep.cells
-               if (why := folder_conflict(cell.config, sweep.out / cell.task / cell.algo, list(cell.grid) or None))]
+  conflicts = []
+  for cell in sweep.cells:
+    why = folder_conflict(cell.config, sweep.out / cell.task / cell.algo, list(cell.grid) or None)
+    if why:
+      conflicts.append(why)
   if conflicts:
-    raise UserError(f"{len(conflicts)} of {len(sweep.cells)} cell folder(s) cannot take this sweep's cells: "
-                    f"{'; '.join(conflicts)}; rerun with their settings to resume them, pass --overwrite to move "
-                    f"them aside and start those cells afresh, or choose another --out")
+    raise UserError(f"{len(conflicts)} of {len(sweep.cells)} cell folder(s) cannot take this "
+                    f"sweep's cells: {'; '.join(conflicts)}; rerun with their settings to resume "
+                    f"them, pass --overwrite to move them aside and start those cells afresh, or "
+                    f"choose another --out")
 
 
 def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s: float | None = 300.0,
@@ -227,8 +232,8 @@ def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s
     log(f"[{i + 1}/{len(sweep.cells)}] {cell.name}: {cell.config.seeds} seeds x {max(1, len(cell.grid))} grid "
         f"points x {cell.config.steps:,} steps")
     result = train_run(cell.config, sweep.out / cell.task / cell.algo, progress=progress, log=log,
-                       grid=list(cell.grid) or None, checkpoint_every_s=checkpoint_every_s, stop_at=stop_at,
-                       overwrite=overwrite)
+                       grid=list(cell.grid) or None, checkpoint_every_s=checkpoint_every_s,
+                       stop_at=stop_at, overwrite=overwrite)
     summaries.append(result["summary"])
     # Only the steps this call ran count toward the rate; those done before it (all of a finished
     # cell's, a resumed cell's first epochs) are not left to do.
@@ -273,8 +278,9 @@ def add_arguments(parser) -> None:
   parser.add_argument("--stop-after", type=float, default=None, metavar="SECONDS",
                       help="stop cleanly, checkpointed, before this many seconds from now (rerun to resume)")
   parser.add_argument("--overwrite", action="store_true",
-                      help="cell folders holding runs with other settings are moved aside (to CELL/.replaced/N) "
-                           "and those cells start afresh; without it the sweep is refused before any compile")
+                      help="cell folders holding runs with other settings are moved aside (to "
+                           "CELL/.replaced/N) and those cells start afresh; without it the sweep "
+                           "is refused before any compile")
   parser.add_argument("--no-progress", action="store_true")
 
 
@@ -310,6 +316,7 @@ def run(ns) -> int:
     return 2
   stop_at = None if ns.stop_after is None else time.time() + ns.stop_after
   result = run_sweep(sweep, progress=not ns.no_progress, log=lambda m: print(m, file=sys.stderr),
-                     checkpoint_every_s=ns.checkpoint_every, stop_at=stop_at, overwrite=ns.overwrite)
+                     checkpoint_every_s=ns.checkpoint_every, stop_at=stop_at,
+                     overwrite=ns.overwrite)
   print(json.dumps({"out": result["out"], "cells": result["cells"], "finished": result["finished"]}))
   return 0

@@ -354,7 +354,8 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
       stepped = jax.tree.map(lambda x: x[0] if num_envs == 1 else x[:num_envs], stepped)
     env, transition, info = per_env(task.advance)(state.env, action, stepped, fresh)
     add = replay_buffer.add if num_envs == 1 else replay_buffer.add_batch
-    finite = replay_buffer.all_finite(transition, batched=num_envs > 1)  # others are counted, not stored
+    # a transition with a NaN or inf is counted, not stored
+    finite = replay_buffer.all_finite(transition, batched=num_envs > 1)
     state = state.replace(env=env, key=key, env_steps=state.env_steps + num_envs,
                           buffer=add(state.buffer, transition, finite))
 
@@ -374,7 +375,8 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
     finite_update = functools.reduce(
         jnp.logical_and, [jnp.isfinite(update_metrics[k]) for k in DIVERGENCE_METRICS])
     step_metrics = dict(done=info.done, episode_return=info.episode_return, **update_metrics,
-                        **diagnostics, nonfinite_updates=jnp.sum(learn & ~finite_update, dtype=jnp.int32),
+                        **diagnostics,
+                        nonfinite_updates=jnp.sum(learn & ~finite_update, dtype=jnp.int32),
                         nonfinite_transitions=jnp.sum(~finite, dtype=jnp.int32))
     if evaluation is None:
       return state, step_metrics

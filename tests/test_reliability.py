@@ -7,12 +7,10 @@ import dataclasses
 import io
 import json
 import math
-import os
 import signal
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 from unittest import mock
 
@@ -37,13 +35,14 @@ from mqes_jax.runner import grid_members, train_run
 CFG = TrainConfig(task="point_mass", algo="sac", steps=900, warmup_steps=200, hidden_sizes=(16, 16),
                   batch_size=32, epochs_per_chunk=3, seeds=4)
 CFG_FLAGS = ["--task", "point_mass", "--algo", "sac", "--steps", "900", "--warmup-steps", "200",
-             "--hidden-sizes", "16,16", "--batch-size", "32", "--epochs-per-chunk", "3", "--seeds", "4"]
+             "--hidden-sizes", "16,16", "--batch-size", "32", "--epochs-per-chunk", "3",
+             "--seeds", "4"]
 GROUPS = (TrainConfig, LearningHyperparams, ExplorationSettings)
 
 
 def _mqes(*args, env, timeout=600):
-  return subprocess.run([sys.executable, "-m", "mqes_jax.cli", *args], capture_output=True, text=True,
-                        timeout=timeout, env=env)
+  return subprocess.run([sys.executable, "-m", "mqes_jax.cli", *args], capture_output=True,
+                        text=True, timeout=timeout, env=env)
 
 
 def _one_line_error(done, command="train") -> str:
@@ -62,7 +61,8 @@ def _one_line_error(done, command="train") -> str:
 
 def test_every_setting_declares_its_range_and_help_shows_it():
   for cls in GROUPS:  # a new field must declare one too
-    missing = {f.name for f in dataclasses.fields(cls)} - {"learning", "exploration"} - set(field_ranges(cls))
+    fields = {f.name for f in dataclasses.fields(cls)} - {"learning", "exploration"}
+    missing = fields - set(field_ranges(cls))
     assert not missing, f"{cls.__name__} fields without a Range in their annotation: {missing}"
   parser = cli.build_parser()
   train = parser._subparsers._group_actions[0].choices["train"]
@@ -87,7 +87,8 @@ def _bad_values(r):
     else:
       options.append(st.sampled_from([math.nan, math.inf, -math.inf]))
       if r.low is not None:
-        options.append(st.floats(max_value=r.low, exclude_max=not r.low_open, allow_nan=False, allow_infinity=False))
+        options.append(st.floats(max_value=r.low, exclude_max=not r.low_open, allow_nan=False,
+                                 allow_infinity=False))
       if r.high is not None:
         options.append(st.floats(min_value=r.high, exclude_min=not r.high_open, allow_nan=False,
                                  allow_infinity=False))
@@ -107,8 +108,8 @@ def _good_values(r):
   if r.kind == "integer":
     out = st.integers(min_value=int(r.low) if r.low is not None else -10**6, max_value=10**6)
   else:
-    out = st.floats(min_value=r.low, max_value=r.high, exclude_min=r.low_open, exclude_max=r.high_open,
-                    allow_nan=False, allow_infinity=False)
+    out = st.floats(min_value=r.low, max_value=r.high, exclude_min=r.low_open,
+                    exclude_max=r.high_open, allow_nan=False, allow_infinity=False)
   return st.one_of(st.none(), out) if r.optional else out
 
 
@@ -123,9 +124,11 @@ def _coupled_valid(draw):
   steps_per_epoch = num_envs * draw(st.integers(1, 50))
   steps = steps_per_epoch * draw(st.integers(1, 20))
   overlap = draw(st.booleans())
-  return {"task": draw(st.sampled_from(task_names())), "algo": draw(st.sampled_from(list(ALGORITHMS))),
+  return {"task": draw(st.sampled_from(task_names())),
+          "algo": draw(st.sampled_from(list(ALGORITHMS))),
           "num_envs": num_envs, "steps_per_epoch": steps_per_epoch, "steps": steps,
-          "warmup_steps": draw(st.one_of(st.none(), st.integers(0, steps))), "overlap_evaluation": overlap,
+          "warmup_steps": draw(st.one_of(st.none(), st.integers(0, steps))),
+          "overlap_evaluation": overlap,
           "episode_length": draw(st.integers(1, steps_per_epoch // num_envs if overlap else 1000)),
           "physics_iterations": None, "physics_ls_iterations": None}
 
@@ -137,7 +140,8 @@ def drawn_settings(draw):
   flat = draw(_coupled_valid())
   bad = set()
   for name, r in ranges.items():
-    choice = draw(st.sampled_from(["default", "good", "bad"] if name not in COUPLED else ["good", "bad"]))
+    kinds = ["default", "good", "bad"] if name not in COUPLED else ["good", "bad"]
+    choice = draw(st.sampled_from(kinds))
     if choice == "bad" and draw(st.integers(0, 3)) == 0:  # few bad fields at a time, often none
       flat[name] = draw(_bad_values(r))
       bad.add(name)
@@ -167,13 +171,14 @@ def test_drawn_settings_are_accepted_or_refused_naming_each_bad_field(drawn):
     assert getattr(group, name) == value
 
 
-_CLI_FIELDS = ("gamma", "tau", "learning_rate", "huber_kappa", "initial_alpha", "beta", "exploration_ratio",
-               "normaliser_c", "steps", "seeds", "batch_size", "num_quantiles", "eval_episodes", "num_samples")
+_CLI_FIELDS = ("gamma", "tau", "learning_rate", "huber_kappa", "initial_alpha", "beta",
+               "exploration_ratio", "normaliser_c", "steps", "seeds", "batch_size", "num_quantiles",
+               "eval_episodes", "num_samples")
 
 
 @st.composite
 def drawn_flags(draw):
-  """(argv of `mqes-jax train`, fields given an out-of-range value): numbers as a user types them."""
+  """(argv of `mqes-jax train`, fields given an out-of-range value): numbers as typed."""
   ranges = {name: r for cls in GROUPS for name, r in field_ranges(cls).items()}
   argv, bad = [], set()
   for name in draw(st.lists(st.sampled_from(_CLI_FIELDS), unique=True, max_size=4)):
@@ -197,8 +202,9 @@ def drawn_flags(draw):
 def test_command_line_settings_are_checked_before_compiling(drawn):
   argv, bad = drawn
   calls, err = [], io.StringIO()
-  with mock.patch("mqes_jax.runner.train_run", side_effect=lambda c, *a, **k: calls.append(c) or {"summary": {}}), \
-       contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+  fake = lambda c, *a, **k: calls.append(c) or {"summary": {}}
+  with mock.patch("mqes_jax.runner.train_run", side_effect=fake), contextlib.redirect_stderr(err), \
+       contextlib.redirect_stdout(io.StringIO()):
     code = cli.main(["train", *argv, "--out", "/nonexistent/run"])
   if bad:
     line = err.getvalue().strip().splitlines()[-1]
@@ -208,10 +214,11 @@ def test_command_line_settings_are_checked_before_compiling(drawn):
     assert code == 0 and len(calls) == 1, err.getvalue()
 
 
+TRACED = ["gamma", "tau", "learning_rate", "beta", "exploration_ratio", "normaliser_c"]
+
+
 @settings(max_examples=100, deadline=None)
-@given(st.sampled_from(sorted(n for cls in GROUPS[1:] for n in field_ranges(cls)
-                              if n in ("gamma", "tau", "learning_rate", "beta", "exploration_ratio", "normaliser_c"))),
-       st.floats(allow_nan=True, allow_infinity=True))
+@given(st.sampled_from(TRACED), st.floats(allow_nan=True, allow_infinity=True))
 def test_every_grid_value_is_range_checked(name, value):
   config = dataclasses.replace(CFG, algo="mqes_g")
   r = {n: r for cls in GROUPS for n, r in field_ranges(cls).items()}[name]
@@ -228,10 +235,11 @@ def test_sweep_files_are_range_checked_and_name_the_file(tmp_path):
 
   f = tmp_path / "bad.toml"
   f.write_text('tasks = ["point_mass"]\nalgos = ["sac"]\n[config]\nlearning_rate = nan\n')
-  with pytest.raises(UserError, match=f"{f}: cell point_mass/sac: learning_rate must be a finite number > 0, got nan"):
+  with pytest.raises(UserError, match=f"{f}: cell point_mass/sac: learning_rate must be a finite "
+                                      f"number > 0, got nan"):
     load_sweep(f)
   f.write_text('tasks = ["point_mass"]\nalgos = ["mqes_g"]\n[grid]\ngamma = [0.9, 1.5]\n')
-  with pytest.raises(UserError, match=f"{f}: cell point_mass/mqes_g: grid point .*gamma must be a number in"):
+  with pytest.raises(UserError, match=f"{f}: cell point_mass/mqes_g: grid point .*gamma must be"):
     load_sweep(f)
   f.write_text('tasks = ["point_mass"\nalgos = ["sac"]\n')
   with pytest.raises(UserError, match=f"{f}: not valid TOML: "):
@@ -252,18 +260,20 @@ def test_user_errors_are_one_line_with_exit_code_2(tmp_path, subprocess_env):
   grid_toml = tmp_path / "grid.toml"
   grid_toml.write_text('tasks = ["point_mass"]\nalgos = ["mqes_g"]\n[grid]\ngamma = [0.9, 1.5]\n')
   cases = [
-      (["train", "--gamma", "1.5", "--out", str(tmp_path / "r1")], "gamma must be a number in (0, 1], got 1.5"),
+      (["train", "--gamma", "1.5", "--out", str(tmp_path / "r1")],
+       "gamma must be a number in (0, 1], got 1.5"),
       (["train", "--learning-rate", "nan", "--out", str(tmp_path / "r2")],
        "learning_rate must be a finite number > 0, got nan"),
       (["train", "--out", str(a_file)], f"{a_file} exists and is not a folder"),
       (["sweep", str(bad_toml), "--out", str(tmp_path / "s")], f"{bad_toml}: not valid TOML: "),
-      (["sweep", str(grid_toml), "--out", str(tmp_path / "s")], f"{grid_toml}: cell point_mass/mqes_g: grid point"),
+      (["sweep", str(grid_toml), "--out", str(tmp_path / "s")],
+       f"{grid_toml}: cell point_mass/mqes_g: grid point"),
       (["report", str(tmp_path / "nothing_here")], "no run"),
   ]
   for argv, expected in cases:
     line = _one_line_error(_mqes(*argv, env=env), argv[0])
     assert expected in line, (argv, line)
-  assert not (tmp_path / "r1").exists() and not (tmp_path / "r2").exists()  # refused before any work
+  assert not (tmp_path / "r1").exists() and not (tmp_path / "r2").exists()  # refused first
 
 
 def test_internal_errors_keep_their_traceback(monkeypatch):
@@ -287,21 +297,24 @@ def _snapshot(folder: Path) -> dict[str, bytes]:
           if p.is_file() and p.name != run_folder.LOCK}
 
 
-def test_rerun_with_other_settings_is_refused_and_overwrite_moves_the_run_aside(tmp_path, subprocess_env):
+def test_rerun_with_other_settings_is_refused_and_overwrite_moves_the_run_aside(tmp_path,
+                                                                               subprocess_env):
   env, out = subprocess_env(), tmp_path / "run"
   first = _mqes("train", *CFG_FLAGS, "--out", str(out), "--no-progress", env=env)
   assert first.returncode == 0, first.stderr[-3000:]
   before = _snapshot(out)
   assert "config.json" in before and "summary.json" in before
 
-  refused = _mqes("train", *CFG_FLAGS, "--learning-rate", "0.001", "--steps", "600", "--out", str(out), env=env)
+  refused = _mqes("train", *CFG_FLAGS, "--learning-rate", "0.001", "--steps", "600",
+                  "--out", str(out), env=env)
   line = _one_line_error(refused)
-  assert f"{out} holds a run with other settings (steps: 900 -> 600; learning_rate: 0.0003 -> 0.001)" in line
+  assert (f"{out} holds a run with other settings (steps: 900 -> 600; learning_rate: 0.0003 -> "
+          f"0.001)") in line
   assert "--overwrite" in line and "compiled" not in refused.stderr
   assert _snapshot(out) == before  # nothing of the finished run was touched
 
-  again = _mqes("train", *CFG_FLAGS, "--learning-rate", "0.001", "--out", str(out), "--overwrite", "--no-progress",
-                env=env)
+  again = _mqes("train", *CFG_FLAGS, "--learning-rate", "0.001", "--out", str(out), "--overwrite",
+                "--no-progress", env=env)
   assert again.returncode == 0, again.stderr[-3000:]
   assert f"moved the earlier run to {out / '.replaced' / '1'}" in again.stderr
   assert _snapshot(out / ".replaced" / "1") == before  # moved, byte for byte
@@ -310,7 +323,8 @@ def test_rerun_with_other_settings_is_refused_and_overwrite_moves_the_run_aside(
   assert [Path(p) for p in rp.load_cells(out)[0].sources] == [out]
 
 
-def test_a_second_process_is_refused_and_a_killed_holders_lock_does_not_block(tmp_path, subprocess_env):
+def test_a_second_process_is_refused_and_a_killed_holders_lock_does_not_block(tmp_path,
+                                                                              subprocess_env):
   env, out = subprocess_env(), tmp_path / "run"
   out.mkdir()
   holder = subprocess.Popen(
@@ -338,16 +352,18 @@ def test_a_second_process_is_refused_and_a_killed_holders_lock_does_not_block(tm
 
 def test_sweep_cells_holding_other_settings_are_refused_before_compiling(tmp_path, subprocess_env):
   spec = tmp_path / "s.toml"
-  spec.write_text('tasks = ["point_mass"]\nalgos = ["sac", "dsac"]\nseeds = 4\n[config]\nsteps = 900\n'
-                  'warmup_steps = 200\nhidden_sizes = [16, 16]\nbatch_size = 32\nepochs_per_chunk = 3\n')
+  spec.write_text('tasks = ["point_mass"]\nalgos = ["sac", "dsac"]\nseeds = 4\n[config]\n'
+                  'steps = 900\nwarmup_steps = 200\nhidden_sizes = [16, 16]\nbatch_size = 32\n'
+                  'epochs_per_chunk = 3\n')
   out = tmp_path / "out"
   cell = out / "point_mass" / "dsac"
   cell.mkdir(parents=True)
   old = dataclasses.replace(CFG, algo="dsac", steps=600).to_dict()
   (cell / "config.json").write_text(json.dumps(old))
-  line = _one_line_error(_mqes("sweep", str(spec), "--out", str(out), env=subprocess_env()), "sweep")
-  assert f"1 of 2 cell folder(s) cannot take this sweep's cells: {cell} holds a run with other settings " \
-         f"(steps: 600 -> 900)" in line
+  done = _mqes("sweep", str(spec), "--out", str(out), env=subprocess_env())
+  line = _one_line_error(done, "sweep")
+  assert (f"1 of 2 cell folder(s) cannot take this sweep's cells: {cell} holds a run with other "
+          f"settings (steps: 600 -> 900)") in line
   assert not (out / "point_mass" / "sac").exists()  # refused before the first cell ran
 
 
@@ -364,7 +380,8 @@ def uninterrupted(tmp_path_factory):
 
 
 def _data_file(run: Path, epoch: int) -> Path:
-  files = [p for p in (run / "checkpoints" / str(epoch) / "state").rglob("*") if p.is_file() and p.parent.name == "d"]
+  files = [p for p in (run / "checkpoints" / str(epoch) / "state").rglob("*")
+           if p.is_file() and p.parent.name == "d"]
   return max(files, key=lambda p: p.stat().st_size)  # the replay buffer's
 
 
@@ -392,13 +409,14 @@ def test_damaged_newest_checkpoint_falls_back_to_the_previous_one(damage, uninte
   assert (tmp_path / checkpoint.UNREADABLE / "6").is_dir()  # set aside, not deleted
 
 
-def test_no_readable_checkpoint_is_refused_saying_how_to_start_afresh(uninterrupted, tmp_path, subprocess_env):
+def test_no_readable_checkpoint_is_refused_saying_how_to_start_afresh(tmp_path, subprocess_env):
   train_run(CFG, tmp_path, progress=False, max_chunks=2, checkpoint_every_s=0)
   for epoch in (3, 6):
     _data_file(tmp_path, epoch).write_bytes(b"")
   line = _one_line_error(_mqes("train", *CFG_FLAGS, "--out", str(tmp_path), env=subprocess_env()))
   assert f"no checkpoint in {tmp_path / 'checkpoints'} can be read (epoch 6: " in line
-  assert "; epoch 3: " in line and "pass --overwrite to move this run aside and start afresh" in line
+  assert "; epoch 3: " in line
+  assert "pass --overwrite to move this run aside and start afresh" in line
   assert checkpoint.all_epochs(tmp_path) == [3, 6]  # left for the user to decide
 
 
@@ -423,8 +441,9 @@ train_run(TrainConfig.from_dict(__import__("json").loads(sys.argv[1])), sys.argv
 
 def test_a_write_killed_midway_leaves_the_previous_checkpoint_and_its_temporary_is_removed(
     uninterrupted, tmp_path, subprocess_env):
-  done = subprocess.run([sys.executable, "-c", _KILLED_IN_SAVE, json.dumps(CFG.to_dict()), str(tmp_path)],
-                        capture_output=True, text=True, timeout=600, env=subprocess_env(devices=4))
+  argv = [sys.executable, "-c", _KILLED_IN_SAVE, json.dumps(CFG.to_dict()), str(tmp_path)]
+  done = subprocess.run(argv, capture_output=True, text=True, timeout=600,
+                        env=subprocess_env(devices=4))  # as this process: the same programs
   assert done.returncode == 9, done.stderr[-3000:]
   left = sorted(p.name for p in (tmp_path / "checkpoints").iterdir())
   assert left[0] == "3" and len(left) == 2 and left[1].startswith("6.orbax-checkpoint-tmp"), left
@@ -467,11 +486,9 @@ def test_non_finite_transitions_are_counted_and_not_stored():
 
   trainer = make_trainer(cfg)
   states = jax.jit(jax.vmap(trainer.init))(*member_inputs(cfg, grid_members(cfg)))
-  nan_actor = jax.tree.map(lambda a, b: jnp.stack([a[0], jnp.full_like(b[1], jnp.nan)]),
-                           states.actor_params, states.actor_params)
-  states = states.replace(actor_params=nan_actor)
+  states = states.replace(actor_params=jax.tree.map(lambda a: a.at[1].set(jnp.nan), states.actor_params))
   run = jax.jit(lambda s, e: trainer.run_epochs(s, e, batched=True))
-  states, metrics = run(states, jnp.arange(2, dtype=jnp.int32))  # a warm-up epoch, then a learning one
+  states, metrics = run(states, jnp.arange(2, dtype=jnp.int32))  # a warm-up epoch, a learning one
   np.testing.assert_array_equal(metrics["nonfinite_transitions"], [[0, cfg.steps_per_epoch]] * 2)
   np.testing.assert_array_equal(metrics["nonfinite_updates"][:, 0], [0, 0])
   assert metrics["nonfinite_updates"][1, 1] == cfg.steps_per_epoch  # its losses are NaN too
@@ -493,7 +510,8 @@ def test_diverged_run_is_warned_listed_and_reported(tmp_path, subprocess_env):
   assert first, "a learning rate of 1e6 should make the losses non-finite"
   warnings = [l for l in done.stderr.splitlines() if l.startswith("warning: seed")]
   for seed, epoch in first.items():  # one line per member, naming its seed and first epoch
-    assert len([l for l in warnings if l.startswith(f"warning: seed {seed} diverged at epoch {epoch}: ")]) == 1
+    start = f"warning: seed {seed} diverged at epoch {epoch}: "
+    assert len([line for line in warnings if line.startswith(start)]) == 1
   assert len(warnings) == len(first), warnings
   summary = json.loads((out / "summary.json").read_text())
   assert {(d["seed"], d["epoch"]) for d in summary["diverged"]} == set(first.items())
@@ -508,7 +526,8 @@ def test_diverged_run_is_warned_listed_and_reported(tmp_path, subprocess_env):
 def test_report_leaves_diverged_seeds_out_of_the_statistics_and_lists_them(tmp_path):
   run = tmp_path / "run"
   run.mkdir()
-  (run / "config.json").write_text(json.dumps(dataclasses.replace(CFG, seeds=5, steps=300).to_dict()))
+  config = dataclasses.replace(CFG, seeds=5, steps=300).to_dict()
+  (run / "config.json").write_text(json.dumps(config))
   scores = {0: 10.0, 1: 20.0, 2: 30.0, 3: 40.0, 4: 1e9}  # seed 4 "scores" 1e9 before its NaNs
   lines = ["seed,epoch,env_steps,eval_return,nonfinite_transitions,nonfinite_updates,train_return"]
   for epoch in (1, 2, 3):

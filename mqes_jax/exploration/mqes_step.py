@@ -139,7 +139,8 @@ class ExplorationSettings:
   """Z^{pi_E}: "gaussian" = N(Q_LB, sigma_ale^2) (MQES_G, Eq. 19) or "quantile" = uniform over min_k z_ki (MQES_Q, Eq. 20)."""
   shift_rule: Annotated[str, one_of(*SHIFT_RULES)] = struct.field(pytree_node=False, default="eq14")
   """"eq14": mean of per-sample normalised shifts (Eq. 14, Alg. 1 line 7) or "eq13": normalise the mean of the v_k (Eq. 13)."""
-  quantile_cdf: Annotated[str, one_of(*QUANTILE_CDFS)] = struct.field(pytree_node=False, default="smooth")
+  quantile_cdf: Annotated[str, one_of(*QUANTILE_CDFS)] = struct.field(pytree_node=False,
+                                                                      default="smooth")
   """Quantile variant's CDF of Z^{pi_E}: "smooth" = mean_i ndtr((z - zE_i) / h) or "hard" = empirical CDF (Eq. 20; our choice)."""
   m_form: Annotated[str, one_of(*M_FORMS)] = struct.field(pytree_node=False, default="paper")
   """"paper": m_i = log(G / sqrt(2 pi Sigma_ii)) + 1 (Eq. 13) or "one": m = 1, OAC's direction (Sec. 5.4.1)."""
@@ -147,7 +148,8 @@ class ExplorationSettings:
   """True: sample Z* (Eq. 18) and follow g_Q + |eps| g_s; False: no Z* samples (K = 1, z* = Q_UB), gradient of Q_UB only (DOAC)."""
   quantile_bandwidth: Annotated[float, positive()] = struct.field(pytree_node=False, default=1.06)
   """Smooth quantile CDF bandwidth h = quantile_bandwidth * std_i(zE) * N^(-1/5) (Silverman's rule; our choice)."""
-  variance_eps: Annotated[float, positive()] = struct.field(pytree_node=False, default=DEFAULT_VARIANCE_EPS)
+  variance_eps: Annotated[float, positive()] = struct.field(pytree_node=False,
+                                                            default=DEFAULT_VARIANCE_EPS)
   """eps in sigma_ale = sqrt(var_i zbar_i + eps) (Eq. 17) and in the spread of zE; keeps N = 1 finite."""
 
   @property
