@@ -116,8 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
   _add_dataclass_flags(train, ExplorationSettings, "exploration step (oac, doac, mqes_g, mqes_q)")
   train.add_argument("--out", default=None, help=f"output directory (default: {DEFAULT_OUT}/TASK-ALGO)")
   train.add_argument("--overwrite", action="store_true",
-                     help="if --out holds a run with other settings, move it aside (to "
-                          "OUT/.replaced/N) and start afresh; without it such a folder is refused")
+                     help="start afresh: move the run --out holds, if any, aside to "
+                          "OUT/.replaced/N (without it, a run with other settings is refused)")
   train.add_argument("--no-progress", action="store_true", help="no progress bar")
 
   import importlib

@@ -333,8 +333,8 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
   resume: continue from the newest readable checkpoint in ``out_dir`` when it holds this run
   (bit-identical to an uninterrupted run on the same device); a finished run is not recomputed.
   False: start afresh, as ``overwrite``.
-  overwrite: a folder holding another run's files is taken over: they are moved aside to
-  ``out_dir/.replaced/N``, then the run starts afresh.
+  overwrite: start afresh: the run files the folder holds (this run's or another's) are moved
+  aside to ``out_dir/.replaced/N`` first.
   checkpoint_every_s: seconds between checkpoints (None: only at the end; 0: after every chunk).
   devices: the seed axis is sharded over these (default: all visible devices).
   max_chunks: stop after this many chunks (for tests of interruption).
@@ -357,7 +357,8 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
       raise run_folder.refusal(conflict or f"{out} holds another run")
     if writer:
       remove_stale_temporaries(out)
-      if conflict or not resume and any((out / name).exists() for name in run_folder.RUN_FILES):
+      held = any((out / name).exists() for name in run_folder.RUN_FILES)
+      if held and (overwrite or not resume):  # (a conflict without them was refused above)
         log(f"{out}: moved the earlier run to {run_folder.move_aside(out)}; starting afresh")
     if jax.process_count() > 1:
       from jax.experimental import multihost_utils
@@ -481,6 +482,9 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
       "device_kind": jax.devices()[0].device_kind,
       "out": str(out),
   }
+  if summary["diverged"]:  # the last lines of a log must not read as a normal run
+    log(f"warning: {len(summary['diverged'])} of {n} member(s) diverged (summary.json lists them): "
+        + "; ".join(member_name({k: e[k] for k in members[0]}) for e in summary["diverged"]))
   if jax.process_index() == 0:
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
   return {"summary": summary, "states": states, "rows": rows, "trainer": trainer, "skipped": False,

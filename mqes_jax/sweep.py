@@ -35,6 +35,7 @@ File format (TOML)::
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import json
@@ -47,6 +48,7 @@ from typing import Any
 from mqes_jax.algorithms import check_algo_name
 from mqes_jax.config import TrainConfig, config_from_flat
 from mqes_jax.envs import check_task_name
+from mqes_jax import run_folder
 from mqes_jax.errors import UserError
 
 HELP = "run a sweep of tasks x algorithms x seeds (x grid) from a TOML file; rerun to resume"
@@ -207,17 +209,25 @@ def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s
   wall-clock deadline (``time.time()``); cells stop checkpointed before it, later cells wait. A cell
   is not started once its compile, assumed as long as the last compile, would end past it (a
   compile cut at the deadline is lost device time). Each cell's folder is owned as a run's
-  (``train_run``): one with other settings is refused, all cells checked first, unless
-  ``overwrite`` (it is moved aside)."""
+  (``train_run``): one with other settings is refused, all cells checked first; ``overwrite``
+  starts every cell afresh, the runs their folders hold moved aside."""
+  import jax
+
+  check_devices(sweep)
+  if not overwrite:
+    check_cell_folders(sweep)
+  run_folder.make_folder(sweep.out)
+  # one sweep process per output folder (each cell's run also holds its own folder's lock)
+  with run_folder.lock(sweep.out) if jax.process_index() == 0 else contextlib.nullcontext():
+    return _run_cells(sweep, progress, log, checkpoint_every_s, stop_at, overwrite)
+
+
+def _run_cells(sweep: Sweep, progress: bool, log, checkpoint_every_s, stop_at, overwrite) -> dict:
   import jax
 
   from mqes_jax.report import report
   from mqes_jax.runner import agreed, train_run
 
-  check_devices(sweep)
-  if not overwrite:
-    check_cell_folders(sweep)
-  sweep.out.mkdir(parents=True, exist_ok=True)
   t0 = time.perf_counter()
   steps_done = 0
   total = sum(c.config.steps * c.config.seeds * max(1, len(c.grid)) for c in sweep.cells)
@@ -278,9 +288,9 @@ def add_arguments(parser) -> None:
   parser.add_argument("--stop-after", type=float, default=None, metavar="SECONDS",
                       help="stop cleanly, checkpointed, before this many seconds from now (rerun to resume)")
   parser.add_argument("--overwrite", action="store_true",
-                      help="cell folders holding runs with other settings are moved aside (to "
-                           "CELL/.replaced/N) and those cells start afresh; without it the sweep "
-                           "is refused before any compile")
+                      help="start every cell afresh: the runs its folders hold are moved aside "
+                           "to CELL/.replaced/N (without it, a cell folder holding a run with "
+                           "other settings refuses the sweep before any compile)")
   parser.add_argument("--no-progress", action="store_true")
 
 

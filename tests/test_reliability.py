@@ -513,6 +513,8 @@ def test_diverged_run_is_warned_listed_and_reported(tmp_path, subprocess_env):
     start = f"warning: seed {seed} diverged at epoch {epoch}: "
     assert len([line for line in warnings if line.startswith(start)]) == 1
   assert len(warnings) == len(first), warnings
+  last = f"warning: {len(first)} of {CFG.seeds} member(s) diverged (summary.json lists them): "
+  assert last in done.stderr
   summary = json.loads((out / "summary.json").read_text())
   assert {(d["seed"], d["epoch"]) for d in summary["diverged"]} == set(first.items())
   result = rp.report(out, out / "report", bootstrap=10, plots=False)
@@ -545,3 +547,15 @@ def test_report_leaves_diverged_seeds_out_of_the_statistics_and_lists_them(tmp_p
   md = (tmp_path / "rep" / "results.md").read_text()
   assert "4/5 seeds, 300 of 300 (1 diverged, left out)" in md and rp.DIVERGED_RULE in md
   assert "diverged, left out: point_mass / sac: seed 4 (epoch 2)" in result["summary"]
+
+
+def test_a_sweep_folder_in_use_is_refused(tmp_path):
+  from mqes_jax.sweep import load_sweep, run_sweep
+
+  spec = tmp_path / "s.toml"
+  spec.write_text(f'tasks = ["point_mass"]\nalgos = ["sac"]\nout = "{tmp_path / "out"}"\n')
+  (tmp_path / "out").mkdir()
+  with run_folder.lock(tmp_path / "out"):  # as another sweep process would
+    with pytest.raises(UserError, match="is in use by another process"):
+      run_sweep(load_sweep(spec), progress=False, log=lambda _: None)
+  assert not (tmp_path / "out" / "point_mass").exists()
