@@ -559,3 +559,9 @@ def test_a_sweep_folder_in_use_is_refused(tmp_path):
     with pytest.raises(UserError, match="is in use by another process"):
       run_sweep(load_sweep(spec), progress=False, log=lambda _: None)
   assert not (tmp_path / "out" / "point_mass").exists()
+
+
+def test_the_report_reads_the_columns_the_loop_writes():
+  from mqes_jax.train import NONFINITE_COUNTS
+
+  assert rp.DIVERGENCE_COLUMNS == NONFINITE_COUNTS  # spelled twice: the report imports no JAX
