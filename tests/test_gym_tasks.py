@@ -101,7 +101,7 @@ def test_bad_backend_pairings_are_refused_before_compiling():
     TrainConfig(task="hopper", physics="mujoco").validate()
   with pytest.raises(ValueError, match=r"PGS solver"):
     TrainConfig(task="gym_humanoid", physics="mjx").validate()
-  with pytest.raises(ValueError, match=r"unknown physics backend 'warp'; valid: mjx, mujoco"):
+  with pytest.raises(ValueError, match=r"physics must be one of 'mjx', 'mujoco' or None, got 'warp'"):
     TrainConfig(task="gym_hopper", physics="warp").validate()
   with pytest.raises(ValueError, match=r"physics_threads"):
     TrainConfig(task="gym_hopper", physics_threads=0).validate()
