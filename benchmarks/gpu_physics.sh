@@ -4,7 +4,8 @@
 #   bash benchmarks/gpu_physics.sh [env] [loop] [agreement]
 #
 # env: the environment step of gym_hopper, gym_ant and gym_humanoid at 1, 20 and 40 members on the
-# mujoco backend (with the host's Batch.step alone), and gym_hopper and gym_ant at 1 and 40 on mjx.
+# mujoco backend (with the host's Batch.step alone), and with ENV_MJX=1 gym_hopper and gym_ant at 1 and
+# 40 on mjx.
 # loop: the 40-member Table 3 program (4 algorithms x 5 seeds x the task and its sparse variant)
 # per loop iteration on gym_hopper and gym_ant, on the backends in LOOP_BACKENDS (default mujoco).
 # Results: $OUT/physics/<mode>.{json,md} and $OUT/physics/log.txt.
@@ -19,8 +20,8 @@ for mode in "${@:-env loop}"; do
     env)
       python3 -m benchmarks.physics_backends env --tasks gym_hopper,gym_ant,gym_humanoid --backends mujoco \
         --members 1,20,40 --out "$out/mujoco" 2>&1 | grep -v -i warp | tee -a "$out/log.txt"
-      python3 -m benchmarks.physics_backends env --tasks gym_hopper,gym_ant --backends mjx --members 1,40 \
-        --out "$out/mjx" 2>&1 | grep -v -i warp | tee -a "$out/log.txt" ;;
+      [ "${ENV_MJX:-0}" = 1 ] && python3 -m benchmarks.physics_backends env --tasks gym_hopper,gym_ant --backends mjx \
+        --members 1,40 --out "$out/mjx" 2>&1 | grep -v -i warp | tee -a "$out/log.txt" ;;
     loop)
       python3 -m benchmarks.physics_backends loop --tasks gym_hopper,gym_ant --backends "${LOOP_BACKENDS:-mujoco}" \
         --out "$out/loop" 2>&1 | grep -v -i warp | tee -a "$out/log.txt" ;;
