@@ -24,6 +24,7 @@ import numpy as np
 from mqes_jax import replay_buffer, run_folder
 from mqes_jax.atomic_files import atomic_write_text, remove_stale_temporaries
 from mqes_jax.config import TrainConfig, config_from_flat
+from mqes_jax.envs import task_backend
 from mqes_jax.errors import UserError
 from mqes_jax.train import NONFINITE_COUNTS, Trainer, make_trainer
 
@@ -229,12 +230,10 @@ def host_physics_devices(config: TrainConfig, devices=None, log=print):
   """The devices a run may shard over: with the mujoco backend, one. Its one host call per loop
   iteration steps every member's simulations on the host's cores, so more devices would only
   split that call; across processes it cannot run at all (refused before compiling)."""
-  from mqes_jax.envs import task_backend
-
   if task_backend(config.task, config.physics) != "mujoco":
     return devices
   if jax.process_count() > 1:
-    raise ValueError("physics=mujoco steps the simulations on one host, so it cannot run under jax.distributed "
+    raise UserError("physics=mujoco steps the simulations on one host, so it cannot run under jax.distributed "
                      f"({jax.process_count()} processes); use physics=mjx")
   devices = list(jax.local_devices() if devices is None else devices)
   if len(devices) > 1:
@@ -497,6 +496,7 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
       "env_steps_per_s": round(steps_run * n / max(run_s, 1e-9), 1),
       "devices": int(mesh.devices.size),
       "device_kind": jax.devices()[0].device_kind,
+      "physics": task_backend(config.task, config.physics),  # the backend that ran (None: no physics)
       "out": str(out),
   }
   if summary["diverged"]:  # the last lines of a log must not read as a normal run
