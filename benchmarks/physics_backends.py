@@ -1,6 +1,8 @@
-"""Physics backends, measured: the environment step, the host physics alone, and a whole loop iteration.
+r"""Physics backends, measured: the environment step, the host physics alone, and a whole loop
+iteration.
 
-    python -m benchmarks.physics_backends env  --tasks gym_hopper,gym_ant --members 1,20,40 --out DIR
+    python -m benchmarks.physics_backends env  --tasks gym_hopper,gym_ant --members 1,20,40 \
+        --out DIR
     python -m benchmarks.physics_backends loop --tasks gym_hopper,gym_ant --out DIR
     python -m benchmarks.physics_backends agreement --steps 300 --out DIR
 
@@ -67,14 +69,16 @@ def time_env_step(task_name: str, backend: str, members: int, steps: int = 100, 
   return 1e3 * _best_of(lambda: rollout(states, jax.random.key(2)), repeats) / steps
 
 
-def time_host_step(task_name: str, members: int, steps: int = 100, threads: int | None = None) -> float:
-  """Milliseconds per ``Batch.step`` of ``members`` simulations from numpy (no JAX): host physics."""
+def time_host_step(task_name: str, members: int, steps: int = 100,
+                   threads: int | None = None) -> float:
+  """Milliseconds per ``Batch.step`` of ``members`` simulations from numpy (no JAX): host
+  physics."""
   from mqes_jax.envs import make_task
 
   task = make_task(task_name, 100, physics="mujoco", physics_threads=threads)
   host = task.env.unwrapped.physics.host
-  words, _, _ = host.reset(np.zeros((members, host.model.nq), np.float32), np.zeros((members, host.model.nv),
-                                                                                     np.float32))
+  words, _, _ = host.reset(np.zeros((members, host.model.nq), np.float32),
+                           np.zeros((members, host.model.nv), np.float32))
   rng = np.random.default_rng(0)
   ctrl = rng.uniform(-1, 1, (steps, members, host.model.nu)).astype(np.float32)
   host.step(words, ctrl[0])
@@ -124,7 +128,8 @@ def time_loop(task: str, backend: str, threads: int | None = None) -> dict:
   the members' gradient steps alone."""
   config, trainer, inputs, n = loop_program(task, backend, threads=threads)
   states = jax.jit(jax.vmap(trainer.init))(*inputs)
-  chunk = jax.jit(lambda s, first: trainer.run_epochs(s, first + jnp.arange(3, dtype=jnp.int32), batched=True))
+  chunk = jax.jit(lambda s, first: trainer.run_epochs(s, first + jnp.arange(3, dtype=jnp.int32),
+                                                      batched=True))
   t0 = time.perf_counter()
   states, _ = jax.block_until_ready(chunk(states, jnp.int32(0)))  # compile + the 3 warm-up epochs
   compile_s = time.perf_counter() - t0
@@ -146,8 +151,9 @@ def time_loop(task: str, backend: str, threads: int | None = None) -> dict:
 
   jax.block_until_ready(updates(states, batch))
   update_ms = 1e3 * _best_of(lambda: updates(states, batch), 2) / 100
-  return {"task": task, "backend": backend, "members": n, "compile_and_warmup_s": round(compile_s, 1),
-          "loop_ms_per_iteration": round(loop_ms, 3), "update_ms_per_iteration": round(update_ms, 3)}
+  return {"task": task, "backend": backend, "members": n,
+          "compile_and_warmup_s": round(compile_s, 1), "loop_ms_per_iteration": round(loop_ms, 3),
+          "update_ms_per_iteration": round(update_ms, 3)}
 
 
 def run_loop(ns) -> list[dict]:
@@ -169,7 +175,8 @@ def first_divergence(task_name: str, steps: int, seed: int = 0) -> dict:
 
   tasks = {b: make_task(task_name, steps, physics=b, physics_threads=1) for b in BACKENDS}
   action_size = tasks["mujoco"].action_size
-  actions = jnp.asarray(np.random.default_rng(seed).uniform(-1, 1, (steps, action_size)).astype(np.float32))
+  actions = jnp.asarray(
+      np.random.default_rng(seed).uniform(-1, 1, (steps, action_size)).astype(np.float32))
   obs = {}
   for b, task in tasks.items():
     state = jax.jit(task.env.reset)(jax.random.key(seed))
@@ -196,14 +203,17 @@ def run_agreement(ns) -> list[dict]:
 
 def write(out: str, mode: str, rows: list[dict], argv: str) -> None:
   os.makedirs(out, exist_ok=True)
-  record = {"command": f"python -m benchmarks.physics_backends {argv}", "machine": machine(), "rows": rows}
+  record = {"command": f"python -m benchmarks.physics_backends {argv}", "machine": machine(),
+            "rows": rows}
   with open(os.path.join(out, f"{mode}.json"), "w") as f:
     json.dump(record, f, indent=2)
   keys = list(dict.fromkeys(k for r in rows for k in r))
-  lines = [f"`{record['command']}` on {record['machine']['device']} ({record['machine']['host_cpus']} host CPUs), "
+  lines = [f"`{record['command']}` on {record['machine']['device']} "
+           f"({record['machine']['host_cpus']} host CPUs), "
            f"jax {jax.__version__}, {record['machine']['date']}", "",
            "| " + " | ".join(keys) + " |", "|" + " --- |" * len(keys)]
-  lines += ["| " + " | ".join("" if r.get(k) is None else str(r[k]) for k in keys) + " |" for r in rows]
+  lines += ["| " + " | ".join("" if r.get(k) is None else str(r[k]) for k in keys) + " |"
+            for r in rows]
   with open(os.path.join(out, f"{mode}.md"), "w") as f:
     f.write("\n".join(lines) + "\n")
 
@@ -211,13 +221,15 @@ def write(out: str, mode: str, rows: list[dict], argv: str) -> None:
 def main(argv=None) -> None:
   import sys
 
-  parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].replace("\n", " "))
   parser.add_argument("mode", choices=("env", "loop", "agreement"))
-  parser.add_argument("--tasks", default="gym_hopper,gym_walker2d,gym_halfcheetah,gym_ant,gym_humanoid,"
-                                         "gym_humanoidstandup,gym_pusher")
+  parser.add_argument("--tasks",
+                      default="gym_hopper,gym_walker2d,gym_halfcheetah,gym_ant,gym_humanoid,"
+                              "gym_humanoidstandup,gym_pusher")
   parser.add_argument("--backends", default=",".join(BACKENDS))
   parser.add_argument("--members", default="1,20,40")
-  parser.add_argument("--threads", type=int, default=None, help="mujoco backend threads (default: all cores)")
+  parser.add_argument("--threads", type=int, default=None,
+                      help="mujoco backend threads (default: all cores)")
   parser.add_argument("--steps", type=int, default=300, help="agreement: rollout length")
   parser.add_argument("--out", default=None, help="folder for <mode>.json and <mode>.md")
   args = list(sys.argv[1:] if argv is None else argv)

@@ -47,7 +47,8 @@ def _rollout_against_gymnasium(name, physics, steps, seed=0):
     action = rng.uniform(-1, 1, task.action_size).astype(np.float32)
     key, k = jax.random.split(key)
     next_state, transition, info = step(state, jnp.asarray(action), k)
-    obs, reward, terminated, _, _ = oracle.step(np.asarray(task.env.ctrl(jnp.asarray(action)), np.float64))
+    obs, reward, terminated, _, _ = oracle.step(
+        np.asarray(task.env.ctrl(jnp.asarray(action)), np.float64))
     records.append(dict(kind="step", ours=np.asarray(transition.next_obs), theirs=obs,
                         reward=(float(transition.reward), reward),
                         terminated=(bool(transition.terminated), bool(terminated)),
@@ -63,7 +64,8 @@ def test_mujoco_backend_equals_gymnasium_v5(name):
   records = _rollout_against_gymnasium(name, "mujoco", ORACLE_STEPS)
   for i, r in enumerate(records):
     # Observations: Gymnasium's float64 values rounded to float32, bit for bit.
-    np.testing.assert_array_equal(r["ours"], np.float32(r["theirs"]), err_msg=f"{name} record {i} ({r['kind']})")
+    np.testing.assert_array_equal(r["ours"], np.float32(r["theirs"]),
+                                  err_msg=f"{name} record {i} ({r['kind']})")
     if r["kind"] == "step":
       ours, theirs = r["reward"]
       # Rewards: Gymnasium's float64 arithmetic vs ours in float32 on float64 readouts.
@@ -91,7 +93,8 @@ def test_mjx_backend_agrees_with_mujoco_over_the_first_steps(name):
       s = task.env.step(s, a)
       return s, s.obs
 
-    _, obs = jax.jit(lambda s, task=task, body=body: jax.lax.scan(body, s, actions))(state.env_state)
+    _, obs = jax.jit(lambda s, task=task, body=body: jax.lax.scan(body, s, actions))(
+        state.env_state)
     observations[b] = np.asarray(obs)
   np.testing.assert_allclose(observations["mjx"], observations["mujoco"], rtol=1e-3, atol=1e-3)
 
@@ -101,15 +104,17 @@ def test_bad_backend_pairings_are_refused_before_compiling():
     TrainConfig(task="hopper", physics="mujoco").validate()
   with pytest.raises(ValueError, match=r"PGS solver"):
     TrainConfig(task="gym_humanoid", physics="mjx").validate()
-  with pytest.raises(ValueError, match=r"physics must be one of 'mjx', 'mujoco' or None, got 'warp'"):
+  with pytest.raises(ValueError,
+                     match=r"physics must be one of 'mjx', 'mujoco' or None, got 'warp'"):
     TrainConfig(task="gym_hopper", physics="warp").validate()
   with pytest.raises(ValueError, match=r"physics_threads"):
     TrainConfig(task="gym_hopper", physics_threads=0).validate()
   assert task_backend("gym_hopper", None) == "mujoco" and task_backend("hopper", None) == "mjx"
 
 
-SMALL = TrainConfig(task="gym_hopper", algo="mqes_g", steps=600, warmup_steps=200, hidden_sizes=(16, 16),
-                    batch_size=32, epochs_per_chunk=2, seeds=2, seed=3, eval_episodes=2)
+SMALL = TrainConfig(task="gym_hopper", algo="mqes_g", steps=600, warmup_steps=200,
+                    hidden_sizes=(16, 16), batch_size=32, epochs_per_chunk=2, seeds=2, seed=3,
+                    eval_episodes=2)
 
 
 @pytest.fixture(scope="module")
@@ -134,7 +139,8 @@ def test_member_of_a_vmapped_mujoco_run_equals_its_single_run(mujoco_run, tmp_pa
   assert len(vm) == len(single["rows"]) == SMALL.num_epochs
   for a, b in zip(vm, single["rows"]):
     for k in ("eval_return", "critic_loss", "train_return"):
-      np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-5, err_msg=f"{k} at epoch {a['epoch']}")
+      np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-5,
+                                 err_msg=f"{k} at epoch {a['epoch']}")
     assert a["physics_unstable"] == b["physics_unstable"] == 0
 
 
@@ -147,8 +153,10 @@ def test_an_unstable_simulation_ends_its_episode_with_finite_values():
   row = np.asarray(fresh.env_state.pipeline_state.physics).view(np.float64).copy()
   row[1 + env.model.nq:1 + env.model.nq + env.model.nv] = 1e12
   state = fresh.replace(env_state=fresh.env_state.replace(
-      pipeline_state=fresh.env_state.pipeline_state.replace(physics=jnp.asarray(row.view(np.uint32)))))
-  next_state, transition, info = jax.jit(task.step)(state, jnp.zeros(task.action_size), jax.random.key(1))
+      pipeline_state=fresh.env_state.pipeline_state.replace(
+          physics=jnp.asarray(row.view(np.uint32)))))
+  next_state, transition, info = jax.jit(task.step)(state, jnp.zeros(task.action_size),
+                                                    jax.random.key(1))
   assert float(info.done) == 1.0
   assert float(transition.reward) == 0.0
   assert np.all(np.isfinite(np.asarray(transition.next_obs)))

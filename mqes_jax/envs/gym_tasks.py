@@ -82,8 +82,8 @@ class ModelInfo:
 def _model_info(model, frame_skip: int) -> ModelInfo:
   ids = {mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, i): i for i in range(model.nbody)}
   return ModelInfo(nq=model.nq, nv=model.nv, dt=float(model.opt.timestep) * frame_skip,
-                   timestep=float(model.opt.timestep), body_mass=np.asarray(model.body_mass, np.float32),
-                   body_ids=ids)
+                   timestep=float(model.opt.timestep),
+                   body_mass=np.asarray(model.body_mass, np.float32), body_ids=ids)
 
 
 def _uniform(key, n, scale):
@@ -140,7 +140,8 @@ def _walker_reward(healthy):
 # -- HalfCheetah-v5 --------------------------------------------------------------------------------
 def _cheetah_reward(before, after, ctrl, m):
   x_velocity = _x_velocity(before, after, m)
-  return x_velocity - _ctrl_cost(0.1, ctrl), {"x_velocity": x_velocity, "x_position": after["qpos"][0]}
+  return (x_velocity - _ctrl_cost(0.1, ctrl),
+          {"x_velocity": x_velocity, "x_position": after["qpos"][0]})
 
 
 # -- Ant-v5 ----------------------------------------------------------------------------------------
@@ -161,14 +162,16 @@ def _ant_healthy(r, m):
 def _ant_reward(before, after, ctrl, m):
   x_velocity = displacement(before, after, "xpos")[1, 0] / m.dt  # main_body = 1, the torso
   contact_cost = 5e-4 * jnp.sum(jnp.square(_ant_contact_forces(after)))
-  value = x_velocity + _ant_healthy(after, m).astype(jnp.float32) - _ctrl_cost(0.5, ctrl) - contact_cost
+  value = (x_velocity + _ant_healthy(after, m).astype(jnp.float32) - _ctrl_cost(0.5, ctrl)
+           - contact_cost)
   return value, {"x_velocity": x_velocity, "x_position": after["qpos"][0]}
 
 
 # -- Humanoid-v5 and HumanoidStandup-v5 ------------------------------------------------------------
 def _humanoid_observe(r, m):
-  return jnp.concatenate([r["qpos"][2:], r["qvel"], r["cinert"][1:].reshape(-1), r["cvel"][1:].reshape(-1),
-                          r["qfrc_actuator"][6:], r["cfrc_ext"][1:].reshape(-1)])
+  return jnp.concatenate([r["qpos"][2:], r["qvel"], r["cinert"][1:].reshape(-1),
+                          r["cvel"][1:].reshape(-1), r["qfrc_actuator"][6:],
+                          r["cfrc_ext"][1:].reshape(-1)])
 
 
 def _humanoid_healthy(r, m):
@@ -184,8 +187,8 @@ def _humanoid_reward(before, after, ctrl, m):
   # mass_center's x: a mass-weighted mean of the bodies' centres, differenced body by body.
   mass = jnp.asarray(m.body_mass)
   x_velocity = jnp.sum(mass * displacement(before, after, "xipos")[:, 0]) / jnp.sum(mass) / m.dt
-  value = (1.25 * x_velocity + 5.0 * _humanoid_healthy(after, m).astype(jnp.float32) - _ctrl_cost(0.1, ctrl)
-           - _quadratic_cost(5e-7, after["cfrc_ext"]))
+  value = (1.25 * x_velocity + 5.0 * _humanoid_healthy(after, m).astype(jnp.float32)
+           - _ctrl_cost(0.1, ctrl) - _quadratic_cost(5e-7, after["cfrc_ext"]))
   return value, {"x_velocity": x_velocity, "x_position": after["qpos"][0]}
 
 
@@ -202,8 +205,8 @@ def _body(r, m, name, field="xpos"):
 
 
 def _pusher_observe(r, m):
-  return jnp.concatenate([r["qpos"][:7], r["qvel"][:7], _body(r, m, "tips_arm"), _body(r, m, "object"),
-                          _body(r, m, "goal")])
+  return jnp.concatenate([r["qpos"][:7], r["qvel"][:7], _body(r, m, "tips_arm"),
+                          _body(r, m, "object"), _body(r, m, "goal")])
 
 
 def _body_gap(r, m, a, b):
@@ -247,29 +250,35 @@ def _not(healthy):
 SPECS: dict[str, GymTaskSpec] = {s.name: s for s in [
     GymTaskSpec("gym_hopper", "Hopper-v5", "hopper.xml", 4, ("qpos", "qvel"), _planar_observe,
                 _walker_reward(_hopper_healthy), _not(_hopper_healthy), _uniform_offsets(5e-3),
-                "Hopper-v5 (Gymnasium): 3-dim action, 11-dim observation; terminates when unhealthy."),
-    GymTaskSpec("gym_walker2d", "Walker2d-v5", "walker2d_v5.xml", 4, ("qpos", "qvel"), _planar_observe,
-                _walker_reward(_walker_healthy), _not(_walker_healthy), _uniform_offsets(5e-3),
-                "Walker2d-v5 (Gymnasium): 6-dim action, 17-dim observation; terminates when unhealthy.",
+                "Hopper-v5 (Gymnasium): 3-dim action, 11-dim observation; terminates when "
+                "unhealthy."),
+    GymTaskSpec("gym_walker2d", "Walker2d-v5", "walker2d_v5.xml", 4, ("qpos", "qvel"),
+                _planar_observe, _walker_reward(_walker_healthy), _not(_walker_healthy),
+                _uniform_offsets(5e-3),
+                "Walker2d-v5 (Gymnasium): 6-dim action, 17-dim observation; terminates when "
+                "unhealthy.",
                 v2_xml="walker2d.xml"),
     GymTaskSpec("gym_halfcheetah", "HalfCheetah-v5", "half_cheetah.xml", 5, ("qpos", "qvel"),
                 lambda r, m: _planar_observe(r, m, clip=None), _cheetah_reward, _never,
                 _uniform_normal_offsets(0.1),
                 "HalfCheetah-v5 (Gymnasium): 6-dim action, 17-dim observation; never terminates."),
-    GymTaskSpec("gym_ant", "Ant-v5", "ant.xml", 5, ("qpos", "qvel", "xpos", "cfrc_ext"), _ant_observe,
-                _ant_reward, _not(_ant_healthy), _uniform_normal_offsets(0.1),
+    GymTaskSpec("gym_ant", "Ant-v5", "ant.xml", 5, ("qpos", "qvel", "xpos", "cfrc_ext"),
+                _ant_observe, _ant_reward, _not(_ant_healthy), _uniform_normal_offsets(0.1),
                 "Ant-v5 (Gymnasium): 8-dim action, 105-dim observation (contact forces included); "
                 "terminates when unhealthy."),
     GymTaskSpec("gym_humanoid", "Humanoid-v5", "humanoid.xml", 5,
-                ("qpos", "qvel", "xipos", "cinert", "cvel", "qfrc_actuator", "cfrc_ext"), _humanoid_observe,
-                _humanoid_reward, _not(_humanoid_healthy), _uniform_offsets(1e-2),
-                "Humanoid-v5 (Gymnasium): 17-dim action, 348-dim observation; terminates when it falls."),
+                ("qpos", "qvel", "xipos", "cinert", "cvel", "qfrc_actuator", "cfrc_ext"),
+                _humanoid_observe, _humanoid_reward, _not(_humanoid_healthy),
+                _uniform_offsets(1e-2),
+                "Humanoid-v5 (Gymnasium): 17-dim action, 348-dim observation; terminates when it "
+                "falls."),
     GymTaskSpec("gym_humanoidstandup", "HumanoidStandup-v5", "humanoidstandup.xml", 5,
                 ("qpos", "qvel", "cinert", "cvel", "qfrc_actuator", "cfrc_ext"), _humanoid_observe,
                 _standup_reward, _never, _uniform_offsets(1e-2),
-                "HumanoidStandup-v5 (Gymnasium): 17-dim action, 348-dim observation; rewarded for height."),
-    GymTaskSpec("gym_pusher", "Pusher-v5", "pusher_v5.xml", 5, ("qpos", "qvel", "xpos"), _pusher_observe,
-                _pusher_reward, _never, _pusher_offsets,
+                "HumanoidStandup-v5 (Gymnasium): 17-dim action, 348-dim observation; rewarded for "
+                "height."),
+    GymTaskSpec("gym_pusher", "Pusher-v5", "pusher_v5.xml", 5, ("qpos", "qvel", "xpos"),
+                _pusher_observe, _pusher_reward, _never, _pusher_offsets,
                 "Pusher-v5 (Gymnasium): 7-dim arm pushing an object to a goal, 23-dim observation.",
                 v2_xml="pusher.xml"),
 ]}
@@ -303,7 +312,8 @@ class GymState:
 
 
 class GymEnv:
-  """A Gymnasium task stepped by a physics backend, with Brax's ``reset(key)`` / ``step(state, a)``."""
+  """A Gymnasium task stepped by a physics backend, with Brax's ``reset(key)`` /
+  ``step(state, a)``."""
 
   def __init__(self, spec: GymTaskSpec, options: PhysicsOptions, gym_model: str = "v5"):
     if gym_model not in GYM_MODELS:
@@ -344,15 +354,17 @@ class GymEnv:
     return self._ctrl_center + self._ctrl_half * action
 
   def _metrics_like(self, readout):
-    _, metrics = jax.eval_shape(lambda r, c: self.spec.reward(r, r, c, self.info), readout, self._ctrl_center)
+    _, metrics = jax.eval_shape(lambda r, c: self.spec.reward(r, r, c, self.info), readout,
+                                self._ctrl_center)
     return {k: jnp.zeros(v.shape, v.dtype) for k, v in metrics.items()}
 
   def reset(self, rng) -> GymState:
     qpos_offset, qvel_offset = self.spec.reset_offsets(rng, self.info)
     physics, readout = self.physics.reset(qpos_offset, qvel_offset)
     metrics = {**self._metrics_like(readout), "physics_unstable": jnp.zeros((), jnp.float32)}
-    return GymState(pipeline_state=GymPipelineState(physics, readout), obs=self.spec.observe(readout, self.info),
-                    reward=jnp.zeros((), jnp.float32), done=jnp.zeros((), jnp.float32), metrics=metrics)
+    return GymState(pipeline_state=GymPipelineState(physics, readout),
+                    obs=self.spec.observe(readout, self.info), reward=jnp.zeros((), jnp.float32),
+                    done=jnp.zeros((), jnp.float32), metrics=metrics)
 
   def step(self, state: GymState, action) -> GymState:
     ctrl = self.ctrl(action)
@@ -367,8 +379,9 @@ class GymEnv:
     reward = jnp.where(bad, 0.0, reward).astype(jnp.float32)
     metrics = {k: jnp.where(bad, 0.0, v).astype(jnp.float32) for k, v in metrics.items()}
     done = (terminated | bad).astype(jnp.float32)
-    return GymState(pipeline_state=GymPipelineState(physics, readout), obs=obs, reward=reward, done=done,
-                    metrics={**metrics, "physics_unstable": bad.astype(jnp.float32)}, info=state.info)
+    return GymState(pipeline_state=GymPipelineState(physics, readout), obs=obs, reward=reward,
+                    done=done, metrics={**metrics, "physics_unstable": bad.astype(jnp.float32)},
+                    info=state.info)
 
 
 def make_gym_env(name: str, options: PhysicsOptions, gym_model: str = "v5") -> GymEnv:

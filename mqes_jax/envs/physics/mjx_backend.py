@@ -53,7 +53,8 @@ class MjxPhysics:
 
   def step(self, data, ctrl):
     data = data.replace(ctrl=jnp.asarray(ctrl, jnp.float32))
-    data = jax.lax.fori_loop(0, self.frame_skip, lambda _, d: self.mjx.step(self.device_model, d), data)
+    data = jax.lax.fori_loop(0, self.frame_skip,
+                             lambda _, d: self.mjx.step(self.device_model, d), data)
     if self.post_constraint:
       data = self.mjx.rne_postconstraint(self.device_model, data)
     unstable = ~(jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel)))

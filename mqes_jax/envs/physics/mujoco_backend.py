@@ -36,7 +36,8 @@ import numpy as np
 from mqes_jax.envs.physics import POST_CONSTRAINT_FIELDS, Readout, field_shapes
 
 _INTEGRATION = mujoco.mjtState.mjSTATE_INTEGRATION
-_INSTABILITY_WARNINGS = [int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoco.mjtWarning.mjWARN_BADQVEL),
+_INSTABILITY_WARNINGS = [int(mujoco.mjtWarning.mjWARN_BADQPOS),
+                         int(mujoco.mjtWarning.mjWARN_BADQVEL),
                          int(mujoco.mjtWarning.mjWARN_BADQACC)]
 
 
@@ -135,7 +136,8 @@ class _HostBatches:
         for name in self.post_constraint:
           out[name][i] = getattr(data, name)
 
-    workers = min(batch.nthread, n // 8)  # MuJoCo's calls release the GIL; small batches stay serial
+    # MuJoCo's calls release the GIL; small batches stay serial
+    workers = min(batch.nthread, n // 8)
     if workers > 1:
       if self._pool is None or self._pool._max_workers < workers:
         self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=workers)
@@ -146,7 +148,8 @@ class _HostBatches:
 
 
 class MujocoPhysics:
-  """``reset`` and ``step`` of one simulation, pure and vmappable, stepped by MuJoCo C on the host."""
+  """``reset`` and ``step`` of one simulation, pure and vmappable, stepped by MuJoCo C on the
+  host."""
 
   backend = "mujoco"
 
@@ -167,17 +170,21 @@ class MujocoPhysics:
 
   def reset(self, qpos_offset, qvel_offset):
     k = sum(self.sizes)
-    shapes = (jax.ShapeDtypeStruct((self.words,), jnp.uint32), jax.ShapeDtypeStruct((k,), jnp.float32),
-              jax.ShapeDtypeStruct((k,), jnp.float32))
-    words, hi, lo = jax.pure_callback(self.host.reset, shapes, jnp.asarray(qpos_offset, jnp.float32),
-                                      jnp.asarray(qvel_offset, jnp.float32), vmap_method="broadcast_all")
+    shapes = (jax.ShapeDtypeStruct((self.words,), jnp.uint32),
+              jax.ShapeDtypeStruct((k,), jnp.float32), jax.ShapeDtypeStruct((k,), jnp.float32))
+    words, hi, lo = jax.pure_callback(self.host.reset, shapes,
+                                      jnp.asarray(qpos_offset, jnp.float32),
+                                      jnp.asarray(qvel_offset, jnp.float32),
+                                      vmap_method="broadcast_all")
     return words, self._unpack(hi, lo)
 
   def step(self, words, ctrl):
     k = sum(self.sizes)
-    shapes = (jax.ShapeDtypeStruct((self.words,), jnp.uint32), jax.ShapeDtypeStruct((k,), jnp.float32),
-              jax.ShapeDtypeStruct((k,), jnp.float32), jax.ShapeDtypeStruct((), jnp.float32))
-    words, hi, lo, unstable = jax.pure_callback(self.host.step, shapes, words, jnp.asarray(ctrl, jnp.float32),
+    shapes = (jax.ShapeDtypeStruct((self.words,), jnp.uint32),
+              jax.ShapeDtypeStruct((k,), jnp.float32), jax.ShapeDtypeStruct((k,), jnp.float32),
+              jax.ShapeDtypeStruct((), jnp.float32))
+    words, hi, lo, unstable = jax.pure_callback(self.host.step, shapes, words,
+                                                jnp.asarray(ctrl, jnp.float32),
                                                 vmap_method="broadcast_all")
     return words, self._unpack(hi, lo), unstable
 
