@@ -19,7 +19,6 @@ Each writes ``<mode>.json`` and ``<mode>.md`` under ``--out`` (with the machine 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import datetime
 import json
 import os
@@ -208,9 +207,9 @@ def write(out: str, mode: str, rows: list[dict], argv: str) -> None:
   with open(os.path.join(out, f"{mode}.json"), "w") as f:
     json.dump(record, f, indent=2)
   keys = list(dict.fromkeys(k for r in rows for k in r))
-  lines = [f"`{record['command']}` on {record['machine']['device']} "
-           f"({record['machine']['host_cpus']} host CPUs), "
-           f"jax {jax.__version__}, {record['machine']['date']}", "",
+  lines = [(f"`{record['command']}` on {record['machine']['device']} "
+            f"({record['machine']['host_cpus']} host CPUs), "
+            f"jax {jax.__version__}, {record['machine']['date']}"), "",
            "| " + " | ".join(keys) + " |", "|" + " --- |" * len(keys)]
   lines += ["| " + " | ".join("" if r.get(k) is None else str(r[k]) for k in keys) + " |"
             for r in rows]

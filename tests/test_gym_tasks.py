@@ -42,20 +42,20 @@ def _rollout_against_gymnasium(name, physics, steps, seed=0):
 
   key, k = jax.random.split(key)
   state = reset(k)
-  records = [dict(kind="reset", ours=np.asarray(state.obs), theirs=start(state))]
+  records = [{"kind": "reset", "ours": np.asarray(state.obs), "theirs": start(state)}]
   for _ in range(steps):
     action = rng.uniform(-1, 1, task.action_size).astype(np.float32)
     key, k = jax.random.split(key)
     next_state, transition, info = step(state, jnp.asarray(action), k)
     obs, reward, terminated, _, _ = oracle.step(
         np.asarray(task.env.ctrl(jnp.asarray(action)), np.float64))
-    records.append(dict(kind="step", ours=np.asarray(transition.next_obs), theirs=obs,
-                        reward=(float(transition.reward), reward),
-                        terminated=(bool(transition.terminated), bool(terminated)),
-                        done=bool(info.done)))
+    records.append({"kind": "step", "ours": np.asarray(transition.next_obs), "theirs": obs,
+                        "reward": (float(transition.reward), reward),
+                        "terminated": (bool(transition.terminated), bool(terminated)),
+                        "done": bool(info.done)})
     state = next_state
     if info.done:
-      records.append(dict(kind="reset", ours=np.asarray(state.obs), theirs=start(state)))
+      records.append({"kind": "reset", "ours": np.asarray(state.obs), "theirs": start(state)})
   return records
 
 

@@ -20,7 +20,8 @@ from __future__ import annotations
 import dataclasses
 import importlib.resources
 import os
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
