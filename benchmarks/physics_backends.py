@@ -50,11 +50,12 @@ def _best_of(fn, repeats: int) -> float:
 
 
 def time_env_step(task_name: str, backend: str, members: int, steps: int = 100, repeats: int = 3,
-                  threads: int | None = None) -> float:
-  """Milliseconds per batched step of ``members`` simulations, inside a jitted scan."""
+                  threads: int | None = None, iterations: int | None = None) -> float:
+  """Milliseconds per batched step of ``members`` simulations, inside a jitted scan
+  (``iterations``: the solver's, None for the model's own)."""
   from mqes_jax.envs import make_task
 
-  task = make_task(task_name, 100, physics=backend, physics_threads=threads)
+  task = make_task(task_name, 100, iterations, physics=backend, physics_threads=threads)
   states = jax.jit(jax.vmap(task.env.reset))(jax.random.split(jax.random.key(0), members))
 
   @jax.jit
@@ -93,12 +94,14 @@ def run_env(ns) -> list[dict]:
     for backend in ns.backends:
       for members in ns.members:
         try:
-          ms = time_env_step(task, backend, members, threads=ns.threads)
+          ms = time_env_step(task, backend, members, threads=ns.threads,
+                             iterations=ns.physics_iterations)
         except ValueError as e:  # a pairing the backend refuses (e.g. a PGS model on MJX)
           rows.append({"task": task, "backend": backend, "members": members, "ms_per_step": None,
                        "note": str(e)})
           continue
-        row = {"task": task, "backend": backend, "members": members, "ms_per_step": round(ms, 4)}
+        row = {"task": task, "backend": backend, "members": members,
+               "physics_iterations": ns.physics_iterations or "model's", "ms_per_step": round(ms, 4)}
         if backend == "mujoco":
           row["host_ms_per_step"] = round(time_host_step(task, members, threads=ns.threads), 4)
         rows.append(row)
@@ -229,6 +232,8 @@ def main(argv=None) -> None:
   parser.add_argument("--members", default="1,20,40")
   parser.add_argument("--threads", type=int, default=None,
                       help="mujoco backend threads (default: all cores)")
+  parser.add_argument("--physics-iterations", type=int, default=None,
+                      help="env: solver iterations (default: the model's own)")
   parser.add_argument("--steps", type=int, default=300, help="agreement: rollout length")
   parser.add_argument("--out", default=None, help="folder for <mode>.json and <mode>.md")
   args = list(sys.argv[1:] if argv is None else argv)

@@ -25,6 +25,7 @@ A simulation that MuJoCo flags as unstable (bad qpos, qvel or qacc, or an error)
 from __future__ import annotations
 
 import concurrent.futures
+import os
 import threading
 
 import jax
@@ -65,7 +66,9 @@ class _HostBatches:
   def _batch(self, n: int, persistent: bool):
     key = (n, persistent)
     if key not in self._batches:
-      batch = mujoco.batch.Batch(self.model, nsim=n, nthread=self.threads, persistent=persistent)
+      # no more threads than simulations: idle threads only add synchronisation
+      nthread = min(self.threads or os.cpu_count() or 1, n)
+      batch = mujoco.batch.Batch(self.model, nsim=n, nthread=nthread, persistent=persistent)
       for name in self.readouts:  # a derived field is copied out only by calls after it is bound
         if name not in self.post_constraint:
           batch.bind(name)
