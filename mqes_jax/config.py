@@ -67,7 +67,7 @@ class TrainConfig:
 
   # task, algo and steps default to the default job (`mqes-jax train`, a few minutes on a CPU);
   # everything else defaults to the paper's protocol (Table 1, protocol.md).
-  task: Annotated[str, TASK_NAME] = "hopper"
+  task: Annotated[str, TASK_NAME] = "gym_hopper"
   """Task name (`mqes-jax tasks` lists them)."""
   algo: Annotated[str, ALGO_NAME] = "mqes_g"
   """Algorithm: sac, dsac, oac, doac, mqes_g, mqes_q."""
