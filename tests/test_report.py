@@ -476,3 +476,20 @@ def test_changed_physics_is_reported_as_a_task_of_its_own(tmp_path):
   from mqes_jax.config import PHYSICS_FIELDS
 
   assert rp.PHYSICS_FIELDS == PHYSICS_FIELDS
+
+
+def test_report_imports_neither_jax_nor_matplotlib():
+  # mqes_jax/__init__.py imports the trainer (JAX): stand in an empty package for it, so that
+  # only the report's own imports (and the modules they import) run
+  import subprocess
+  import sys
+
+  package = Path(rp.__file__).resolve().parents[1]
+  code = ("import sys, types\n"
+          "pkg = types.ModuleType('mqes_jax')\n"
+          f"pkg.__path__ = [{str(package)!r}]\n"
+          "sys.modules['mqes_jax'] = pkg\n"
+          "import mqes_jax.report\n"
+          "print(sorted(m for m in ('jax', 'jaxlib', 'matplotlib') if m in sys.modules))\n")
+  out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+  assert out.stdout.strip() == "[]"

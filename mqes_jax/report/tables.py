@@ -1,0 +1,295 @@
+"""Per-cell results (seeds' scores, mean, std, IQM, status) and the tables written from them:
+results.md, results.csv, cells.csv, scores.csv and orderings.csv."""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import zlib
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mqes_jax import paper_results
+from mqes_jax.atomic_files import atomic_write_text
+from mqes_jax.report.loading import DIVERGED_RULE, Cell, SeedData, _algo_rank, _task_rank
+from mqes_jax.report.stats import DEFAULT_BOOTSTRAP, DEFAULT_SEED, iqm_ci, orderings, sample_std
+
+DEFAULT_LAST_EPOCHS = 10
+
+
+def seed_score(data: SeedData, last_epochs: int) -> tuple[float, int]:
+  """(mean eval_return over the seed's last ``last_epochs`` evaluations, evaluations used)."""
+  if data.eval_returns.size == 0:
+    return math.nan, 0
+  tail = data.eval_returns[-max(1, last_epochs):]
+  return float(np.mean(tail)), int(tail.size)
+
+
+def _cell_rng(seed: int, cell: Cell) -> np.random.Generator:
+  """A generator for this cell alone: reproducible, and independent of which other cells exist."""
+  return np.random.default_rng([seed, zlib.crc32(cell.task.encode()),
+                                zlib.crc32(cell.label.encode()), cell.budget])
+
+
+def cell_results(cell: Cell, last_epochs: int = DEFAULT_LAST_EPOCHS,
+                 bootstrap: int = DEFAULT_BOOTSTRAP, seed: int = DEFAULT_SEED,
+                 iqm_method: str = "trim") -> dict[str, Any]:
+  seed_ids = sorted(cell.seeds, key=lambda s: (str(type(s)), s))
+  scored = {s: seed_score(cell.seeds[s], last_epochs) for s in seed_ids}
+  diverged = {s: cell.seeds[s].diverged_epoch for s in seed_ids
+              if cell.seeds[s].diverged_epoch is not None}
+  scores = np.array([scored[s][0] for s in seed_ids
+                     if np.isfinite(scored[s][0]) and s not in diverged])
+  lo_steps, hi_steps = cell.steps_range
+  point, ci_lo, ci_hi = iqm_ci(scores, reps=bootstrap, rng=_cell_rng(seed, cell), method=iqm_method)
+  paper = paper_results.paper_value(cell.task, cell.algo)
+  status = "complete" if cell.complete else "incomplete"
+  why = []
+  if not cell.seeds:
+    why.append("no metrics yet")
+  elif lo_steps < cell.budget:
+    why.append(f"steps {_steps_text(lo_steps)} of {_steps_text(cell.budget)}")
+  if cell.missing_seeds and cell.seeds:
+    why.append(f"{len(cell.seeds)} of {len(cell.expected_seeds | set(cell.seeds))} seeds")
+  unscored = [s for s in seed_ids if not np.isfinite(scored[s][0]) and s not in diverged]
+  if unscored:
+    why.append(f"{len(unscored)} seed(s) without an evaluation")
+  if diverged:
+    why.append(f"{len(diverged)} diverged seed(s) left out: {diverged_text(diverged)}")
+  return {
+      "task": cell.task,
+      "algo": cell.algo,
+      "label": cell.label,
+      "parts": dict(cell.parts),
+      "seeds": int(scores.size),
+      "seeds_expected": len(cell.expected_seeds | set(cell.seeds)),
+      "seeds_diverged": len(diverged),
+      "seed_ids": seed_ids,
+      "steps_min": lo_steps,
+      "steps_max": hi_steps,
+      "budget": cell.budget,
+      "complete": cell.complete,
+      "status": status if not why else f"{status}: " + "; ".join(why),
+      "mean": float(np.mean(scores)) if scores.size else math.nan,
+      "std": sample_std(scores),
+      "iqm": point,
+      "iqm_lo": ci_lo,
+      "iqm_hi": ci_hi,
+      "scores": {s: scored[s] for s in seed_ids},
+      "diverged": diverged,
+      "paper_mean": paper[0] if paper else math.nan,
+      "paper_std": paper[1] if paper else math.nan,
+      "paper_budget": paper_results.paper_budget(cell.task) if paper else None,
+      "sources": list(cell.sources),
+      "notes": list(cell.notes),
+  }
+
+
+def diverged_text(diverged: dict) -> str:
+  """{3: 12, 4: 20} -> "seed 3 (epoch 12), seed 4 (epoch 20)"."""
+  return ", ".join(f"seed {s} (epoch {e})" for s, e in diverged.items())
+
+
+def _num(x: float, like: float | None = None) -> str:
+  """1 decimal, as the paper's Table 3; 3 significant digits for small values. ``like``: format as
+  that number would be (so that a std or an interval reads at its mean's precision)."""
+  if x is None or not np.isfinite(x):
+    return "n/a"
+  ref = x if like is None or not np.isfinite(like) else like
+  return f"{x:.1f}" if abs(ref) >= 1 or ref == 0 else f"{x:.3g}"
+
+
+def _steps_text(s: int | None) -> str:
+  if s is None:
+    return "n/a"
+  s = int(s)
+  if s >= 1000:
+    return f"{s // 1000}k" if s % 1000 == 0 else f"{s / 1000:.1f}k"
+  return str(s)
+
+
+def mean_std_text(mean: float, std: float) -> str:
+  if not np.isfinite(mean):
+    return "n/a"
+  return f"{_num(mean)} ± {_num(std, like=mean)}"
+
+
+def iqm_text(point: float, lo: float, hi: float) -> str:
+  if not np.isfinite(point):
+    return "n/a"
+  return f"{_num(point)} [{_num(lo, like=point)}, {_num(hi, like=point)}]"
+
+
+INCOMPLETE_MARK = "†"
+DIVERGED_MARK = "‡"
+
+
+def _csv_value(v) -> Any:
+  if isinstance(v, float) and not np.isfinite(v):
+    return ""
+  if isinstance(v, bool):
+    return int(v)
+  return v
+
+
+def _write_csv(path: Path, columns: list[str], rows: list[dict]) -> None:
+  out = io.StringIO()
+  writer = csv.DictWriter(out, fieldnames=columns, lineterminator="\n", extrasaction="ignore")
+  writer.writeheader()
+  for r in rows:
+    writer.writerow({k: _csv_value(r.get(k, "")) for k in columns})
+  atomic_write_text(path, out.getvalue())
+
+
+WIDE_FIELDS = ("mean", "std", "iqm", "iqm_lo", "iqm_hi", "seeds", "seeds_expected",
+               "seeds_diverged", "steps_min", "steps_max", "budget", "complete", "status")
+
+
+def _column_groups(results: list[dict]) -> list[tuple[str, list[str]]]:
+  """[(algo, [cell labels in order])], algorithms in the paper's order."""
+  groups: dict[str, list[str]] = {}
+  for r in results:
+    labels = groups.setdefault(r["algo"], [])
+    if r["label"] not in labels:
+      labels.append(r["label"])
+  return [(a, groups[a]) for a in sorted(groups, key=_algo_rank)]
+
+
+def _has_paper(algo: str, tasks: Iterable[str]) -> bool:
+  return any(paper_results.paper_value(t, algo) is not None for t in tasks)
+
+
+def write_tables(results: list[dict], out: Path, last_epochs: int, bootstrap: int, seed: int,
+                 iqm_method: str) -> dict[str, Path]:
+  tasks = sorted({r["task"] for r in results}, key=_task_rank)
+  groups = _column_groups(results)
+  by_key = {(r["task"], r["label"]): r for r in results}
+  paper_label = paper_results.LABEL
+
+  # --- results.csv: one row per task, one column group per cell (+ the paper's value per algo)
+  columns = ["task", "paper_task", "paper_budget"]
+  for algo, labels in groups:
+    for label in labels:
+      columns += [f"{label}:{f}" for f in WIDE_FIELDS]
+    if _has_paper(algo, tasks):
+      columns += [f"{algo}:{paper_label}:mean", f"{algo}:{paper_label}:std"]
+  rows = []
+  for task in tasks:
+    row = {"task": task, "paper_task": paper_results.paper_task_name(task) or "",
+           "paper_budget": paper_results.paper_budget(task) or ""}
+    for algo, labels in groups:
+      for label in labels:
+        r = by_key.get((task, label))
+        if r is not None:
+          row.update({f"{label}:{f}": r[f] for f in WIDE_FIELDS})
+      p = paper_results.paper_value(task, algo)
+      if p is not None:
+        row[f"{algo}:{paper_label}:mean"], row[f"{algo}:{paper_label}:std"] = p
+    rows.append(row)
+  paths = {"results_csv": out / "results.csv"}
+  _write_csv(paths["results_csv"], columns, rows)
+
+  # --- cells.csv / scores.csv: long form
+  cell_cols = ["task", "algo", "label", "seeds", "seeds_expected", "seed_ids", "diverged_seeds",
+               "steps_min", "steps_max", "budget", "complete", "status", "mean", "std", "iqm",
+               "iqm_lo", "iqm_hi", "paper_mean", "paper_std", "paper_budget", "sources"]
+  paths["cells_csv"] = out / "cells.csv"
+  _write_csv(paths["cells_csv"], cell_cols,
+             [r | {"seed_ids": " ".join(map(str, r["seed_ids"])), "sources": " ".join(r["sources"]),
+                   "diverged_seeds": " ".join(map(str, r["diverged"])),
+                   "paper_budget": r["paper_budget"] or ""} for r in results])
+  score_rows = []
+  for r in results:
+    for s, (score, used) in r["scores"].items():
+      score_rows.append({"task": r["task"], "label": r["label"], "seed": s, "score": score,
+                         "evals_used": used, "diverged": r["diverged"].get(s, "")})
+  paths["scores_csv"] = out / "scores.csv"
+  _write_csv(paths["scores_csv"], ["task", "label", "seed", "score", "evals_used", "diverged"],
+             score_rows)
+
+  # --- results.md
+  header = ["task", "paper budget"]
+  for algo, labels in groups:
+    for label in labels:
+      header += [f"{label} mean ± std", f"{label} IQM [95% CI]", f"{label} seeds, steps"]
+    if _has_paper(algo, tasks):
+      header.append(f"{algo} {paper_label}")
+  lines = ["# Results at the budget", "",
+           "| " + " | ".join(header) + " |", "| " + " | ".join("---" for _ in header) + " |"]
+  for task in tasks:
+    cells = [task, (_steps_text(paper_results.paper_budget(task))
+                    if paper_results.paper_budget(task) else "—")]
+    for algo, labels in groups:
+      for label in labels:
+        r = by_key.get((task, label))
+        if r is None:
+          cells += ["—", "—", "—"]
+          continue
+        mark = "" if r["complete"] else f" {INCOMPLETE_MARK}"
+        mark += f" {DIVERGED_MARK}" if r["diverged"] else ""
+        lo, hi = r["steps_min"], r["steps_max"]
+        steps = _steps_text(lo) if lo == hi else f"{_steps_text(lo)}–{_steps_text(hi)}"
+        where = f"{r['seeds']}/{r['seeds_expected']} seeds, {steps} of {_steps_text(r['budget'])}"
+        if r["diverged"]:
+          where += f" ({len(r['diverged'])} diverged, left out)"
+        if not r["complete"]:
+          where += " (incomplete)"
+        cells += [mean_std_text(r["mean"], r["std"]) + mark,
+                  iqm_text(r["iqm"], r["iqm_lo"], r["iqm_hi"]) + mark, where]
+      if _has_paper(algo, tasks):
+        p = paper_results.paper_value(task, algo)
+        cells.append(mean_std_text(*p) if p else "—")
+    lines.append("| " + " | ".join(cells) + " |")
+  iqm_desc = ("scipy.stats.trim_mean(scores, 0.25), as in rliable: floor(n/4) scores dropped at "
+              "each end"
+              if iqm_method == "trim" else
+              "mean over the quantile range [0.25, 0.75], boundary scores fractionally weighted")
+  lines += [
+      "",
+      ("Score of a seed: the mean eval_return (undiscounted return of deterministic evaluation "
+       f"episodes) over its last {last_epochs} evaluations, i.e. at the budget (or at the last "
+       "step reached, for incomplete cells). mean ± std: over seeds, sample std (ddof=1). IQM: "
+       f"interquartile mean over seeds ({iqm_desc}), with a 95% percentile interval from a "
+       f"stratified bootstrap ({bootstrap} resamples of the seeds with replacement, seed {seed}). "
+       "\"seeds, steps\": seeds scored / configured, env steps per seed reached of the configured "
+       "budget."),
+      (f"{INCOMPLETE_MARK} incomplete: fewer steps than the configured budget or fewer seeds than "
+       "configured; these are not final results."),
+      f"{DIVERGED_MARK} diverged seeds: {DIVERGED_RULE} (under \"Diverged seeds\").",
+      (f"{paper_label}: {paper_results.SOURCE}; the paper's tasks differ from these Brax MJX tasks "
+       "(observations, dynamics), so absolute values compare only loosely."),
+  ]
+  order = orderings(results, bootstrap, seed)
+  if order:
+    lines += ["", "## The paper's orderings", "",
+              "| task | claim | seeds | mean difference [95% CI] | our runs |",
+              "| --- | --- | --- | --- | --- |"]
+    for o in order:
+      diff = ("—" if not math.isfinite(o["difference"])
+              else iqm_text(o["difference"], o["lo"], o["hi"]))
+      lines.append(f"| {o['task']} | {o['claim']} | {o['seeds']} | {diff} | {o['verdict']} |")
+    lines += ["", ("Claim \"A >= B\" (paper, Table 3) against the 95% percentile interval of "
+                   f"mean(A) - mean(B) over seeds' scores ({bootstrap} bootstrap resamples, each "
+                   "algorithm's seeds resampled on their own): supports = interval above 0, "
+                   "contradicts = below 0, cannot tell = it covers 0.")]
+  paths["orderings_csv"] = out / "orderings.csv"
+  _write_csv(paths["orderings_csv"],
+             ["task", "claim", "seeds", "difference", "lo", "hi", "verdict"], order)
+  incomplete = [r for r in results if not r["complete"]]
+  if incomplete:
+    lines += ["", "## Incomplete cells", ""]
+    lines += [f"- {r['task']} / {r['label']}: {r['status']}" for r in incomplete]
+  diverged = [r for r in results if r["diverged"]]
+  if diverged:
+    lines += ["", "## Diverged seeds", "", f"Rule: {DIVERGED_RULE}.", ""]
+    lines += [f"- {r['task']} / {r['label']}: {diverged_text(r['diverged'])}" for r in diverged]
+  notes = [(r, n) for r in results for n in r["notes"]]
+  if notes:
+    lines += ["", "## Notes", ""] + [f"- {r['task']} / {r['label']}: {n}" for r, n in notes]
+  paths["results_md"] = out / "results.md"
+  atomic_write_text(paths["results_md"], "\n".join(lines) + "\n")
+  return paths
