@@ -260,8 +260,9 @@ def write_tables(results: list[dict], out: Path, last_epochs: int, bootstrap: in
       (f"{INCOMPLETE_MARK} incomplete: fewer steps than the configured budget or fewer seeds than "
        "configured; these are not final results."),
       f"{DIVERGED_MARK} diverged seeds: {DIVERGED_RULE} (under \"Diverged seeds\").",
-      (f"{paper_label}: {paper_results.SOURCE}; the paper's tasks differ from these Brax MJX tasks "
-       "(observations, dynamics), so absolute values compare only loosely."),
+      (f"{paper_label}: {paper_results.SOURCE}. Brax's MJX tasks (names without gym_) differ "
+       "from the paper's in observations and dynamics, so their values compare only loosely; "
+       "Gymnasium's v5 tasks (gym_*) differ from v2 as docs/gym_tasks.md lists."),
   ]
   order = orderings(results, bootstrap, seed)
   if order:
