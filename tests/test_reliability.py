@@ -42,7 +42,7 @@ GROUPS = (TrainConfig, LearningHyperparams, ExplorationSettings)
 
 def _mqes(*args, env, timeout=600):
   return subprocess.run([sys.executable, "-m", "mqes_jax.cli", *args], capture_output=True,
-                        text=True, timeout=timeout, env=env)
+                        text=True, timeout=timeout, env=env, check=False)
 
 
 def _one_line_error(done, command="train") -> str:
@@ -277,7 +277,7 @@ def test_user_errors_are_one_line_with_exit_code_2(tmp_path, subprocess_env):
 
 
 def test_internal_errors_keep_their_traceback(monkeypatch):
-  import mqes_jax.runner as runner
+  from mqes_jax import runner
 
   def broken(*a, **k):
     raise ZeroDivisionError("a bug")
@@ -344,10 +344,10 @@ def test_a_second_process_is_refused_and_a_killed_holders_lock_does_not_block(tm
     holder.send_signal(signal.SIGKILL)  # no chance to clean up: its lock file stays behind
     holder.wait()
   assert (out / run_folder.LOCK).read_text().strip() == str(holder.pid)
-  with run_folder.lock(out):  # the kernel dropped the dead holder's lock
-    with pytest.raises(UserError, match="in use by another process"):  # and it excludes others
-      with run_folder.lock(out):
-        pass
+  # the kernel dropped the dead holder's lock, and the new holder excludes others
+  with run_folder.lock(out), pytest.raises(UserError, match="in use by another process"), \
+      run_folder.lock(out):
+    pass
 
 
 def test_sweep_cells_holding_other_settings_are_refused_before_compiling(tmp_path, subprocess_env):
@@ -385,24 +385,36 @@ def _data_file(run: Path, epoch: int) -> Path:
   return max(files, key=lambda p: p.stat().st_size)  # the replay buffer's
 
 
-@pytest.mark.parametrize("damage", ["truncate", "flip"])
-def test_damaged_newest_checkpoint_falls_back_to_the_previous_one(damage, uninterrupted, tmp_path):
-  first = train_run(CFG, tmp_path, progress=False, max_chunks=2, checkpoint_every_s=0)
-  assert first["summary"] is None and checkpoint.all_epochs(tmp_path) == [3, 6]  # two kept
-  f = _data_file(tmp_path, 6)
+def _damage(run: Path, epoch: int, damage: str) -> None:
+  if damage == "digest":  # arrays that differ from their recorded checksums, whatever the codec
+    f = run / "checkpoints" / str(epoch) / "digest" / "metadata"  # orbax JsonSave writes it
+    record = json.loads(f.read_text())
+    name = next(iter(record["state"]))
+    record["state"][name] ^= 1
+    f.write_text(json.dumps(record))
+    return
+  f = _data_file(run, epoch)
   data = bytearray(f.read_bytes())
   if damage == "truncate":
     data = data[: len(data) // 2]
-  else:  # a flipped byte reads back without an error from TensorStore: the digest catches it
+  else:  # a flipped byte: caught by the decompressor, or (where it decodes) by the checksum
     data[len(data) // 2] ^= 0xFF
   f.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("damage", ["truncate", "flip", "digest"])
+def test_damaged_newest_checkpoint_falls_back_to_the_previous_one(damage, uninterrupted, tmp_path):
+  first = train_run(CFG, tmp_path, progress=False, max_chunks=2, checkpoint_every_s=0)
+  assert first["summary"] is None and checkpoint.all_epochs(tmp_path) == [3, 6]  # two kept
+  _damage(tmp_path, 6, damage)
   logs = []
   second = train_run(CFG, tmp_path, progress=False, log=logs.append)
   said = [m for m in logs if "cannot be read" in m]
   assert len(said) == 1 and "\n" not in said[0], logs
   assert said[0].startswith(f"checkpoint {tmp_path / 'checkpoints' / '6'} cannot be read (")
   assert said[0].endswith("trying the previous one (epoch 3)")
-  assert ("checksum" in said[0]) == (damage == "flip")
+  if damage == "digest":
+    assert "checksum" in said[0], said[0]
   assert f"resuming {tmp_path} from epoch 3" in logs
   assert second["summary"] is not None
   assert (tmp_path / "metrics.csv").read_text() == (uninterrupted / "metrics.csv").read_text()
@@ -442,7 +454,7 @@ train_run(TrainConfig.from_dict(__import__("json").loads(sys.argv[1])), sys.argv
 def test_a_write_killed_midway_leaves_the_previous_checkpoint_and_its_temporary_is_removed(
     uninterrupted, tmp_path, subprocess_env):
   argv = [sys.executable, "-c", _KILLED_IN_SAVE, json.dumps(CFG.to_dict()), str(tmp_path)]
-  done = subprocess.run(argv, capture_output=True, text=True, timeout=600,
+  done = subprocess.run(argv, capture_output=True, text=True, timeout=600, check=False,
                         env=subprocess_env(devices=4))  # as this process: the same programs
   assert done.returncode == 9, done.stderr[-3000:]
   left = sorted(p.name for p in (tmp_path / "checkpoints").iterdir())
@@ -555,9 +567,9 @@ def test_a_sweep_folder_in_use_is_refused(tmp_path):
   spec = tmp_path / "s.toml"
   spec.write_text(f'tasks = ["point_mass"]\nalgos = ["sac"]\nout = "{tmp_path / "out"}"\n')
   (tmp_path / "out").mkdir()
-  with run_folder.lock(tmp_path / "out"):  # as another sweep process would
-    with pytest.raises(UserError, match="is in use by another process"):
-      run_sweep(load_sweep(spec), progress=False, log=lambda _: None)
+  with run_folder.lock(tmp_path / "out"), \
+      pytest.raises(UserError, match="is in use by another process"):  # as another sweep would
+    run_sweep(load_sweep(spec), progress=False, log=lambda _: None)
   assert not (tmp_path / "out" / "point_mass").exists()
 
 
