@@ -163,3 +163,17 @@ def test_an_unstable_simulation_ends_its_episode_with_finite_values():
   assert float(next_state.env_state.metrics["physics_unstable"]) == 0.0  # a fresh episode follows
   stepped = jax.jit(env.step)(state.env_state, jnp.zeros(task.action_size))
   assert float(stepped.metrics["physics_unstable"]) == 1.0
+
+
+@pytest.mark.parametrize("name", ["gym_sparse_hopper", "gym_sparse_humanoidstandup", "gym_stochastic_ant"])
+def test_gym_variants_step_on_the_mujoco_backend(name):
+  task = make_task(name, EPISODE, physics="mujoco", physics_threads=1)
+  state = jax.jit(task.reset)(jax.random.key(0))
+  step = jax.jit(task.step)
+  rewards = []
+  for t in range(20):
+    state, transition, _ = step(state, jnp.full(task.action_size, 0.5), jax.random.key(t))
+    rewards.append(float(transition.reward))
+  if "sparse" in name:  # the indicator of the base task's quantity reaching its threshold
+    assert set(rewards) <= {0.0, 1.0}
+  assert np.all(np.isfinite(np.asarray(state.obs)))

@@ -25,7 +25,7 @@ from mqes_jax import checkpoint, cli, run_folder
 from mqes_jax import report as rp
 from mqes_jax.algorithms import ALGORITHMS
 from mqes_jax.config import LearningHyperparams, TrainConfig, config_from_flat, flat_field_names
-from mqes_jax.envs import task_names
+from mqes_jax.envs import task_names, task_spec
 from mqes_jax.errors import UserError
 from mqes_jax.exploration import ExplorationSettings
 from mqes_jax.ranges import field_ranges
@@ -115,7 +115,7 @@ def _good_values(r):
 
 # Fields bound by rules between fields (multiples, the physics' task): drawn together when valid.
 COUPLED = {"task", "algo", "steps", "steps_per_epoch", "num_envs", "episode_length", "warmup_steps",
-           "overlap_evaluation", "physics_iterations", "physics_ls_iterations"}
+           "overlap_evaluation", "physics_iterations", "physics_ls_iterations", "physics"}
 
 
 @st.composite
@@ -124,7 +124,8 @@ def _coupled_valid(draw):
   steps_per_epoch = num_envs * draw(st.integers(1, 50))
   steps = steps_per_epoch * draw(st.integers(1, 20))
   overlap = draw(st.booleans())
-  return {"task": draw(st.sampled_from(task_names())),
+  task = draw(st.sampled_from(task_names()))
+  return {"task": task, "physics": draw(st.sampled_from([None, *task_spec(task).backends])),
           "algo": draw(st.sampled_from(list(ALGORITHMS))),
           "num_envs": num_envs, "steps_per_epoch": steps_per_epoch, "steps": steps,
           "warmup_steps": draw(st.one_of(st.none(), st.integers(0, steps))),

@@ -22,7 +22,7 @@ from mqes_jax.envs import (
 )
 from mqes_jax.envs.time_limit import make_episode_fns
 
-SPARSE = [f"sparse_{b}" for b in sparse.SPARSE_BASES]
+SPARSE = [f"sparse_{b}" for b in sparse.SPARSE_BASES if not b.startswith("gym_")]  # Brax's
 VARIANTS = SPARSE + ["stochastic_ant"]
 # Building an MJX model takes seconds: the default run builds one variant, the slow run all.
 BUILT_BY_DEFAULT = {"stochastic_ant"}
@@ -51,7 +51,7 @@ def test_variants_registered_with_descriptions_and_shipped_thresholds():
     assert entry["quantile"] == 0.999 and entry["num_samples"] == entry["episodes"] * entry["episode_length"]
     assert entry["command"].startswith(f"mqes-jax calibrate-sparse --task {base} ")
     assert entry["paper_threshold"] == sparse.PAPER_THRESHOLDS[base]
-    assert f"{entry['threshold']:.3g}" in descriptions[f"sparse_{base}"]
+    assert f"{entry['threshold']:.3g}" in descriptions[sparse.sparse_name(base)]
 
 
 @pytest.mark.parametrize("name", [n if n in BUILT_BY_DEFAULT else pytest.param(n, marks=pytest.mark.slow)
