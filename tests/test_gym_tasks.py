@@ -123,6 +123,7 @@ def mujoco_run(tmp_path_factory):
   return out, train_run(SMALL, out, progress=False)
 
 
+@pytest.mark.slow
 def test_resume_on_the_mujoco_backend_equals_uninterrupted_bit_exact(mujoco_run, tmp_path):
   full_dir, _ = mujoco_run
   first = train_run(SMALL, tmp_path, progress=False, max_chunks=1, checkpoint_every_s=0)

@@ -298,6 +298,7 @@ def _snapshot(folder: Path) -> dict[str, bytes]:
           if p.is_file() and p.name != run_folder.LOCK}
 
 
+@pytest.mark.slow
 def test_rerun_with_other_settings_is_refused_and_overwrite_moves_the_run_aside(tmp_path,
                                                                                subprocess_env):
   env, out = subprocess_env(), tmp_path / "run"
@@ -452,6 +453,7 @@ train_run(TrainConfig.from_dict(__import__("json").loads(sys.argv[1])), sys.argv
 """
 
 
+@pytest.mark.slow
 def test_a_write_killed_midway_leaves_the_previous_checkpoint_and_its_temporary_is_removed(
     uninterrupted, tmp_path, subprocess_env):
   argv = [sys.executable, "-c", _KILLED_IN_SAVE, json.dumps(CFG.to_dict()), str(tmp_path)]
