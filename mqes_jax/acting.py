@@ -118,8 +118,15 @@ def load_params(run_dir, seed: int | None = None, point: dict | None = None) -> 
   """
   from mqes_jax import checkpoint
   from mqes_jax.config import TrainConfig
-  from mqes_jax.runner import (GRID_ALGO, GRID_TASK, behaviour_algos, grid_members, member_inputs, member_tasks,
-                               traced_field_names)
+  from mqes_jax.runner import (
+    GRID_ALGO,
+    GRID_TASK,
+    behaviour_algos,
+    grid_members,
+    member_inputs,
+    member_tasks,
+    traced_field_names,
+  )
   from mqes_jax.train import make_trainer
 
   run_dir = Path(run_dir)

@@ -8,7 +8,7 @@ and return ``(action in [-1, 1], diagnostics)``. The policy's pre-tanh mean may 
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp

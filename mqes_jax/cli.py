@@ -8,8 +8,10 @@ import dataclasses
 import json
 import os
 import sys
+import types
 import typing
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 DEFAULT_OUT = "runs/default"
 
@@ -36,13 +38,16 @@ def _put_checkout_on_path() -> None:
     sys.path.append(root)
 
 
+_UNIONS = (typing.Union, types.UnionType)  # Optional[T] and T | None
+
+
 def _parse_value(kind, text: str):
   origin = typing.get_origin(kind)
   args = typing.get_args(kind)
-  if origin is typing.Union and type(None) in args:  # Optional[T]
+  if origin in _UNIONS and type(None) in args:  # T | None
     if text.lower() in ("none", "auto"):
       return None
-    return _parse_value([a for a in args if a is not type(None)][0], text)
+    return _parse_value(next(a for a in args if a is not type(None)), text)
   if origin is tuple:
     return tuple(int(x) for x in text.replace("x", ",").split(",") if x)
   if kind is bool:
@@ -60,7 +65,7 @@ def _parser_of(kind):
   """``text -> value`` for a field of type ``kind``, named after the type, so that argparse's
   message reads "invalid float value: 'abc'"."""
   base = kind
-  if typing.get_origin(kind) is typing.Union:  # Optional[T]: named T
+  if typing.get_origin(kind) in _UNIONS:  # T | None: named T
     base = next(a for a in typing.get_args(kind) if a is not type(None))
   parse = lambda text: _parse_value(kind, text)
   parse.__name__ = getattr(typing.get_origin(base) or base, "__name__", "setting")

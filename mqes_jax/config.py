@@ -14,14 +14,15 @@ import ast
 import dataclasses
 import functools
 import inspect
+import itertools
 import textwrap
-from typing import Annotated, Any, Optional
+from typing import Annotated, Any
 
 from flax import struct
 
 from mqes_jax.envs.physics import PHYSICS_BACKENDS
 from mqes_jax.errors import UserError
-from mqes_jax.exploration import ExplorationSettings
+from mqes_jax.field_names import PHYSICS_FIELDS
 from mqes_jax.ranges import BOOLEAN, check_fields, integer, named, number, one_of, positive
 
 
@@ -41,6 +42,68 @@ TASK_NAME = named(_check_task, "a task name (`mqes-jax tasks` lists them)")
 ALGO_NAME = named(_check_algo, "an algorithm name (`mqes-jax algos` lists them)")
 
 
+VARIANTS = ("gaussian", "quantile")
+SHIFT_RULES = ("eq14", "eq13")
+QUANTILE_CDFS = ("smooth", "hard")
+M_FORMS = ("paper", "one")
+
+DEFAULT_VARIANCE_EPS = 1e-8
+"""eps inside sigma_ale = sqrt(var + eps): keeps sigma_ale and its gradient finite when N = 1 or
+all quantiles coincide."""
+
+
+@struct.dataclass
+class ExplorationSettings:
+  """Settings of the MQES / DOAC / OAC exploration step.
+
+  Float fields are pytree leaves (traced), so a vmapped grid over them compiles once; the other
+  fields are static (a change means a new compile). Call ``validate()`` before compiling.
+  """
+
+  exploration_ratio: Annotated[float, number(0)] = 0.8
+  """sqrt(2 kl_radius): Mahalanobis length of the shift, KL(pi_E||pi_T) <= kl_radius (Eqs. 12-14; Table 1: 0.8). Used by MQES and DOAC."""
+  beta: Annotated[float, number(0)] = 1.6
+  """Uncertainty ratio beta in Q_UB/Q_LB = mu_Z +- beta sigma_epi (Eqs. 16, 19; Table 1: 1.6). Used by MQES and DOAC."""
+  normaliser_c: Annotated[float, positive()] = 0.5
+  """Normalisation factor C in G = Phi / C (Eq. 11; Table 1: 0.5)."""
+  oac_beta_ub: Annotated[float, number(0)] = 4.66
+  """OAC only: beta_UB in Q_UB = mean(Q1, Q2) + beta_UB |Q1 - Q2| / 2 (microsoft/oac-explore's published setting 4.66)."""
+  oac_delta: Annotated[float, number(0)] = 23.53
+  """OAC only: KL radius delta, shift length sqrt(2 delta) (microsoft/oac-explore's published setting 23.53)."""
+  num_samples: Annotated[int, integer(1)] = struct.field(pytree_node=False, default=10)
+  """K, samples of Z* in the Monte Carlo estimate of Eq. 14 (not given in the paper)."""
+  variant: Annotated[str, one_of(*VARIANTS)] = struct.field(pytree_node=False, default="gaussian")
+  """Z^{pi_E}: "gaussian" = N(Q_LB, sigma_ale^2) (MQES_G, Eq. 19) or "quantile" = uniform over min_k z_ki (MQES_Q, Eq. 20)."""
+  shift_rule: Annotated[str, one_of(*SHIFT_RULES)] = struct.field(pytree_node=False, default="eq14")
+  """"eq14": mean of per-sample normalised shifts (Eq. 14, Alg. 1 line 7) or "eq13": normalise the mean of the v_k (Eq. 13)."""
+  quantile_cdf: Annotated[str, one_of(*QUANTILE_CDFS)] = struct.field(pytree_node=False,
+                                                                      default="smooth")
+  """Quantile variant's CDF of Z^{pi_E}: "smooth" = mean_i ndtr((z - zE_i) / h) or "hard" = empirical CDF (Eq. 20; our choice)."""
+  m_form: Annotated[str, one_of(*M_FORMS)] = struct.field(pytree_node=False, default="paper")
+  """"paper": m_i = log(G / sqrt(2 pi Sigma_ii)) + 1 (Eq. 13) or "one": m = 1, OAC's direction (Sec. 5.4.1)."""
+  use_z_sampling: Annotated[bool, BOOLEAN] = struct.field(pytree_node=False, default=True)
+  """True: sample Z* (Eq. 18) and follow g_Q + |eps| g_s; False: no Z* samples (K = 1, z* = Q_UB), gradient of Q_UB only (DOAC)."""
+  quantile_bandwidth: Annotated[float, positive()] = struct.field(pytree_node=False, default=1.06)
+  """Smooth quantile CDF bandwidth h = quantile_bandwidth * std_i(zE) * N^(-1/5) (Silverman's rule; our choice)."""
+  variance_eps: Annotated[float, positive()] = struct.field(pytree_node=False,
+                                                            default=DEFAULT_VARIANCE_EPS)
+  """eps in sigma_ale = sqrt(var_i zbar_i + eps) (Eq. 17) and in the spread of zE; keeps N = 1 finite."""
+
+  @property
+  def kl_radius(self):
+    """The paper's alpha (KL radius): exploration_ratio^2 / 2."""
+    return 0.5 * self.exploration_ratio**2
+
+  def validate(self) -> ExplorationSettings:
+    """Checks every field against its declared range without compiling; raises ``UserError``
+    naming each bad value and the valid ones. Traced (float) fields are checked only when
+    concrete, so this also runs under jit."""
+    problems = check_fields(self)
+    if problems:
+      raise UserError("; ".join(problems))
+    return self
+
+
 @struct.dataclass
 class LearningHyperparams:
   """Traced learning hyperparameters (paper Table 1)."""
@@ -57,8 +120,6 @@ class LearningHyperparams:
   """Initial entropy temperature; tuned automatically towards the target entropy -|A|."""
 
 
-PHYSICS_FIELDS = ("physics_iterations", "physics_ls_iterations")
-"""TrainConfig fields that change the task's physics (None: the task's own)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,7 +144,7 @@ class TrainConfig:
   """Environment steps (= gradient steps) between evaluations (paper: 100); counted over all of a seed's num_envs environments."""
   num_envs: Annotated[int, integer(1)] = 1
   """Environments each seed steps at once (paper: 1). Each loop iteration takes one step in every one of them, then num_envs gradient steps, so there is still one gradient step per environment step, but the behaviour policy changes every num_envs steps instead of every step. A deviation from the paper's protocol (`mqes-jax report` names such runs as a task of their own, e.g. `hopper [num_envs=4]`), worth it where a physics call is latency-bound (a GPU): a run takes num_envs times fewer sequential steps. steps_per_epoch must be a multiple of it."""
-  warmup_steps: Annotated[Optional[int], integer(0, optional=True)] = None
+  warmup_steps: Annotated[int | None, integer(0, optional=True)] = None
   """Steps collected with the untrained, unshifted policy before updates start (rounded up to whole epochs). None: min(10000, steps // 10)."""
   batch_size: Annotated[int, integer(1)] = 256
   """Minibatch size of each gradient step."""
@@ -91,7 +152,7 @@ class TrainConfig:
   """Hidden layer sizes of actor and critics."""
   num_quantiles: Annotated[int, integer(1)] = 20
   """Quantiles N of the distributional critics (dsac, doac, mqes_*)."""
-  buffer_capacity: Annotated[Optional[int], integer(1, optional=True)] = None
+  buffer_capacity: Annotated[int | None, integer(1, optional=True)] = None
   """Replay capacity per seed. None: min(1e6, steps)."""
   eval_episodes: Annotated[int, integer(1)] = 10
   """Deterministic evaluation episodes per evaluation."""
@@ -99,13 +160,13 @@ class TrainConfig:
   """Evaluate every this many epochs."""
   overlap_evaluation: Annotated[bool, BOOLEAN] = False
   """Step each epoch's evaluation episodes alongside the next epoch's training steps (one env call per step for both) instead of in a loop of their own: the same evaluations (same policy, same keys) and the same training, in about half the sequential steps. Worth it where a step is latency-bound (a GPU); needs episode_length <= steps_per_epoch."""
-  physics_iterations: Annotated[Optional[int], integer(1, optional=True)] = None
+  physics_iterations: Annotated[int | None, integer(1, optional=True)] = None
   """MJX constraint-solver iterations (the model's `opt.iterations`). None keeps the task's own: Brax sets 1 for ant and humanoid on MJX and keeps the XML's value elsewhere (4 for hopper, walker2d and halfcheetah). Fewer iterations make a GPU step much faster, and they change the physics, so report any change (`mqes-jax report` names such runs as a task of their own). Sparse variants keep the thresholds calibrated under the task's own settings."""
-  physics_ls_iterations: Annotated[Optional[int], integer(1, optional=True)] = None
+  physics_ls_iterations: Annotated[int | None, integer(1, optional=True)] = None
   """MJX line-search steps per solver iteration (the model's `opt.ls_iterations`). None keeps the task's own: 4 for Brax's ant and humanoid, MuJoCo's 50 elsewhere. It changes the physics, like physics_iterations."""
-  physics: Annotated[Optional[str], one_of(*PHYSICS_BACKENDS, optional=True)] = None
+  physics: Annotated[str | None, one_of(*PHYSICS_BACKENDS, optional=True)] = None
   """Physics backend that steps the task's MuJoCo model: `mujoco` (MuJoCo C in float64 on the host's cores, called from inside the compiled loop; equals Gymnasium's own environment) or `mjx` (MuJoCo XLA, float32, on the device). None: the task's default, mujoco for the gym_* tasks and mjx for Brax's (which run on mjx only). `mqes-jax tasks` lists each task's backends."""
-  physics_threads: Annotated[Optional[int], integer(1, optional=True)] = None
+  physics_threads: Annotated[int | None, integer(1, optional=True)] = None
   """Host threads of the mujoco backend's thread pool. None: all cores."""
   gym_model: Annotated[str, one_of("v5", "v4")] = "v5"
   """Model XML of the gym_* tasks: v5 (Gymnasium's current one) or v4 (the model the paper's v2 tasks used, where v5 changed it: Walker2d's foot friction, Pusher's object density)."""
@@ -143,7 +204,7 @@ class TrainConfig:
       n -= 1
     return n
 
-  def validate(self) -> "TrainConfig":
+  def validate(self) -> TrainConfig:
     """Checks every field against its declared range, then the rules between fields; raises
     ``UserError`` naming each bad value and the valid ones. Compiles nothing."""
     problems = check_fields(self) + check_fields(self.learning) + check_fields(self.exploration)
@@ -187,7 +248,7 @@ class TrainConfig:
     }
 
   @classmethod
-  def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+  def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
     d = {k: v for k, v in d.items() if k != "grid"}  # a run record may carry its grid beside the config
     d["learning"] = LearningHyperparams(**d.get("learning", {}))
     d["exploration"] = ExplorationSettings(**d.get("exploration", {}))
@@ -202,7 +263,7 @@ def field_docs(cls) -> dict[str, str]:
   tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
   body = tree.body[0].body
   docs = {}
-  for node, nxt in zip(body, body[1:]):
+  for node, nxt in itertools.pairwise(body):
     if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
         and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
         and isinstance(nxt.value.value, str)):

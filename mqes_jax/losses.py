@@ -5,10 +5,9 @@ Critic outputs have shape [2, N] (two critics, N quantiles; N = 1 for scalar cri
 
 from __future__ import annotations
 
+import chex
 import jax
 import jax.numpy as jnp
-
-import chex
 
 
 def huber(x: jax.Array, kappa: jax.Array) -> jax.Array:

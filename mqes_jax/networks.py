@@ -9,11 +9,12 @@
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple, Sequence
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import flax.linen as nn
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # as in the SAC and DSAC reference implementations
 

@@ -52,7 +52,7 @@ def base_task(task: str) -> str:
   Gymnasium's version of a task, ``"gym_sparse_hopper [physics=mujoco]"``, -> ``"sparse_hopper"`` (the paper's
   tasks are gym's)."""
   name = task.split(" [", 1)[0]
-  return name[len("gym_"):] if name.startswith("gym_") else name
+  return name.removeprefix("gym_")
 
 
 def paper_value(task: str, algo: str) -> tuple[float, float] | None:

@@ -15,11 +15,10 @@ import functools
 import math
 from typing import Any
 
+import chex
 import jax
 import jax.numpy as jnp
 from flax import struct
-
-import chex
 
 
 @struct.dataclass

@@ -39,13 +39,15 @@ import math
 import os
 import sys
 import zlib
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 
 from mqes_jax import paper_results
 from mqes_jax.atomic_files import atomic_path, atomic_write_text
+from mqes_jax.field_names import PHYSICS_FIELDS
 
 HELP = "learning curves (PNG) and results tables (mean +- std, IQM + bootstrap CI, paper's Table 3) of a run or sweep"
 
@@ -58,8 +60,6 @@ IGNORED_CONFIG_FIELDS = frozenset({"seed", "seeds", "epochs_per_chunk", "overlap
 """Config fields that never distinguish cells: runs differing only in these are merged (seeds pooled)."""
 
 
-PHYSICS_FIELDS = ("physics_iterations", "physics_ls_iterations")
-"""``mqes_jax.config.PHYSICS_FIELDS``, spelled here so that the report imports no JAX (a test keeps them equal)."""
 
 PROTOCOL_FIELDS = {"num_envs": 1}
 """Settings that change the paper's protocol (with its value): named in the task like the physics."""
@@ -760,17 +760,17 @@ def write_tables(results: list[dict], out: Path, last_epochs: int, bootstrap: in
               "mean over the quantile range [0.25, 0.75], boundary scores fractionally weighted")
   lines += [
       "",
-      f"Score of a seed: the mean eval_return (undiscounted return of deterministic evaluation episodes) over "
+      (f"Score of a seed: the mean eval_return (undiscounted return of deterministic evaluation episodes) over "
       f"its last {last_epochs} evaluations, i.e. at the budget (or at the last step reached, for incomplete "
       f"cells). mean ± std: over seeds, sample std (ddof=1). IQM: interquartile mean over seeds ({iqm_desc}), "
       f"with a 95% percentile interval from a stratified bootstrap ({bootstrap} resamples of the seeds with "
       f"replacement, seed {seed}). \"seeds, steps\": seeds scored / configured, env steps per seed reached of "
-      f"the configured budget.",
-      f"{INCOMPLETE_MARK} incomplete: fewer steps than the configured budget or fewer seeds than configured; "
-      f"these are not final results.",
+      f"the configured budget."),
+      (f"{INCOMPLETE_MARK} incomplete: fewer steps than the configured budget or fewer seeds than configured; "
+       f"these are not final results."),
       f"{DIVERGED_MARK} diverged seeds: {DIVERGED_RULE} (under \"Diverged seeds\").",
-      f"{paper_label}: {paper_results.SOURCE}; the paper's tasks differ from these Brax MJX tasks "
-      f"(observations, dynamics), so absolute values compare only loosely.",
+      (f"{paper_label}: {paper_results.SOURCE}; the paper's tasks differ from these Brax MJX tasks "
+       f"(observations, dynamics), so absolute values compare only loosely."),
   ]
   order = orderings(results, bootstrap, seed)
   if order:
@@ -779,9 +779,9 @@ def write_tables(results: list[dict], out: Path, last_epochs: int, bootstrap: in
     for o in order:
       diff = "—" if not math.isfinite(o["difference"]) else iqm_text(o["difference"], o["lo"], o["hi"])
       lines.append(f"| {o['task']} | {o['claim']} | {o['seeds']} | {diff} | {o['verdict']} |")
-    lines += ["", "Claim \"A >= B\" (paper, Table 3) against the 95% percentile interval of mean(A) - mean(B) "
-              f"over seeds' scores ({bootstrap} bootstrap resamples, each algorithm's seeds resampled on their own): "
-              "supports = interval above 0, contradicts = below 0, cannot tell = it covers 0."]
+    lines += ["", ("Claim \"A >= B\" (paper, Table 3) against the 95% percentile interval of mean(A) - mean(B) "
+                   f"over seeds' scores ({bootstrap} bootstrap resamples, each algorithm's seeds resampled on their "
+                   "own): supports = interval above 0, contradicts = below 0, cannot tell = it covers 0.")]
   paths["orderings_csv"] = out / "orderings.csv"
   _write_csv(paths["orderings_csv"], ["task", "claim", "seeds", "difference", "lo", "hi", "verdict"], order)
   incomplete = [r for r in results if not r["complete"]]
@@ -922,8 +922,8 @@ def report(run_dir: str | os.PathLike, out_dir: str | os.PathLike | None = None,
 
   incomplete = [f"{r['task']} / {r['label']} ({r['status']})" for r in results if not r["complete"]]
   tasks = {c.task for c in cells}
-  lines = [f"report of {run_dir}: {len(cells)} cell(s) over {len(tasks)} task(s), "
-           f"{len(cells) - len(incomplete)} complete, {len(incomplete)} incomplete"]
+  lines = [(f"report of {run_dir}: {len(cells)} cell(s) over {len(tasks)} task(s), "
+            f"{len(cells) - len(incomplete)} complete, {len(incomplete)} incomplete")]
   lines += [f"  incomplete: {x}" for x in incomplete]
   lines += [f"  diverged, left out: {r['task']} / {r['label']}: {diverged_text(r['diverged'])}"
             for r in results if r["diverged"]]

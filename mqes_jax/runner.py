@@ -11,11 +11,13 @@ import csv
 import dataclasses
 import io
 import json
+import math
 import os
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -288,20 +290,25 @@ def member_name(member: dict) -> str:
   return f"seed {member['seed']}" + (f" ({point})" if point else "")
 
 
+def _count(v) -> int:
+  """A metrics.csv count cell as an int: 0 when missing or NaN (a row that counted nothing)."""
+  return int(v) if isinstance(v, (int, float)) and not math.isnan(v) else 0
+
+
 def diverged_members(rows: Sequence[dict], members: Sequence[dict]) -> list[dict]:
   """The members with a non-finite loss, Q-value or transition in any row: each member's label
   with ``epoch`` (the first such epoch) and the totals of the counts (``NONFINITE_COUNTS``)."""
   found = {}
   for r in rows:
     counts = {k: r.get(k) for k in NONFINITE_COUNTS}
-    if not any(isinstance(v, (int, float)) and v == v and v > 0 for v in counts.values()):
+    if not any(_count(v) > 0 for v in counts.values()):
       continue
     key = json.dumps({k: r[k] for k in members[0]})
     entry = found.setdefault(key, {**{k: r[k] for k in members[0]}, "epoch": r["epoch"],
                                    **{k: 0 for k in NONFINITE_COUNTS}})
     entry["epoch"] = min(entry["epoch"], r["epoch"])
     for k, v in counts.items():
-      entry[k] += int(v) if isinstance(v, (int, float)) and v == v else 0
+      entry[k] += _count(v)
   order = [json.dumps(m) for m in members]
   return sorted(found.values(),
                 key=lambda e: order.index(json.dumps({k: e[k] for k in members[0]})))

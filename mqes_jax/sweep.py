@@ -45,12 +45,12 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from mqes_jax import run_folder
 from mqes_jax.algorithms import check_algo_name
 from mqes_jax.config import TrainConfig, config_from_flat
 from mqes_jax.envs import check_task_name
-from mqes_jax import run_folder
-from mqes_jax.errors import UserError
 from mqes_jax.envs.sparse import strip_sparse
+from mqes_jax.errors import UserError
 
 HELP = "run a sweep of tasks x algorithms x seeds (x grid) from a TOML file; rerun to resume"
 
@@ -163,8 +163,9 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
     config = task_config(task_group[0], group)
     cell_grid = grid
     if len(task_group) > 1 or len(group) > 1:  # members labelled by what varies among them
-      label = lambda t, a: ({GRID_TASK: t} if len(task_group) > 1 else {}) | ({GRID_ALGO: a} if len(group) > 1 else {})
-      cell_grid = tuple({**p, **label(t, a)} for p in (grid or ({},)) for t in task_group for a in group)
+      labels = [({GRID_TASK: t} if len(task_group) > 1 else {}) | ({GRID_ALGO: a} if len(group) > 1 else {})
+                for t in task_group for a in group]
+      cell_grid = tuple({**p, **label} for p in (grid or ({},)) for label in labels)
     cells.append(Cell("+".join(task_group), "+".join(group), config, cell_grid))
   for cell in cells:  # checked here, before anything compiles
     if cell.grid:

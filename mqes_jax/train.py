@@ -16,7 +16,8 @@ environment calls, which is what a latency-bound GPU step costs.
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -27,10 +28,23 @@ from mqes_jax import losses, replay_buffer
 from mqes_jax.algorithms import get_algorithm
 from mqes_jax.behaviour import make_behaviour_policy
 from mqes_jax.config import TrainConfig
-from mqes_jax.envs import EpisodeState, Task, Transition, check_task_name, make_task, physics_group_size
+from mqes_jax.envs import (
+  EpisodeState,
+  Task,
+  Transition,
+  check_task_name,
+  make_task,
+  physics_group_size,
+)
 from mqes_jax.envs.sparse import reward_variants
 from mqes_jax.envs.time_limit import canonical
-from mqes_jax.networks import Networks, make_networks, pad_outputs, sample_tanh_gaussian, squashed_sample
+from mqes_jax.networks import (
+  Networks,
+  make_networks,
+  pad_outputs,
+  sample_tanh_gaussian,
+  squashed_sample,
+)
 
 
 @struct.dataclass
@@ -316,8 +330,8 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
     log_alpha = optax.apply_updates(state.log_alpha, updates)
 
     target_critic_params = optax.incremental_update(critic_params, state.target_critic_params, hp.tau)
-    metrics = dict(critic_loss=critic_loss, actor_loss=actor_loss, alpha=alpha,
-                   entropy=-jnp.mean(log_prob), q_mean=q_mean)
+    metrics = {"critic_loss": critic_loss, "actor_loss": actor_loss, "alpha": alpha,
+                 "entropy": -jnp.mean(log_prob), "q_mean": q_mean}
     state = state.replace(
         actor_params=actor_params, critic_params=critic_params, target_critic_params=target_critic_params,
         log_alpha=log_alpha, actor_opt_state=actor_opt_state, critic_opt_state=critic_opt_state,

@@ -73,7 +73,7 @@ def _progress_as_reward(env, base: str):
   return ProgressAsReward(env)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def make_sampler(task: str, episodes: int, policies: int = DEFAULT_POLICIES, episode_length: int = 100,
                  quantile: float = QUANTILE, physics: str | None = None):
   """Returns jitted ``sample(key) -> (samples[episodes * episode_length], quantile_value)``."""

@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import json
 import os
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -139,7 +139,7 @@ def threshold(base: str) -> float:
   return float(entry["threshold"])
 
 
-def SparseReward(env, base: str, threshold_value):  # noqa: N802 (a class, built lazily)
+def SparseReward(env, base: str, threshold_value):
   """Returns the Brax wrapper of ``env`` whose reward is ``1[progress >= threshold_value]``.
 
   ``threshold_value`` may be a Python float or a traced scalar. ``state.metrics`` gains

@@ -31,7 +31,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-DEFAULTS = dict(base_std=0.05, scale=0.25, slope=1.0, x0=3.0)
+DEFAULTS = {"base_std": 0.05, "scale": 0.25, "slope": 1.0, "x0": 3.0}
 _NOISE_STREAM = 0x5A7  # fold_in constant: the noise stream is independent of the base env's use of the key
 
 
@@ -53,7 +53,7 @@ def _key_data(key) -> jax.Array:
   return jax.random.key_data(key).astype(jnp.uint32)
 
 
-def HeteroscedasticObsNoise(env, base_std: float = DEFAULTS["base_std"], scale: float = DEFAULTS["scale"],  # noqa: N802
+def HeteroscedasticObsNoise(env, base_std: float = DEFAULTS["base_std"], scale: float = DEFAULTS["scale"],
                             slope: float = DEFAULTS["slope"], x0: float = DEFAULTS["x0"]):
   """Wraps a Brax Ant-like env (torso = link 0) with the observation noise documented above.
 

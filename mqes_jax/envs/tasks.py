@@ -11,7 +11,8 @@ import contextlib
 import dataclasses
 import io
 import warnings
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 
@@ -269,7 +270,8 @@ _register_gym_tasks()
 
 # Task variants: sparse rewards (Sec. 5.3) and Stochastic Ant (Sec. 5.4.1), of the Brax and the
 # Gymnasium tasks. Their modules import Brax only when a task is built, so registering stays cheap.
-from mqes_jax.envs import sparse as _sparse, stochastic_ant as _stochastic_ant  # noqa: E402
+from mqes_jax.envs import sparse as _sparse
+from mqes_jax.envs import stochastic_ant as _stochastic_ant
 
 _sparse.register_all(register_task, task_spec)
 _stochastic_ant.register_all(register_task, task_spec)

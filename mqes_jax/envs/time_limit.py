@@ -12,7 +12,8 @@ many steps in one batched call (on a GPU a reset per step costs as much latency 
 
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp

@@ -1,14 +1,10 @@
 """Exploration steps: MQES (Eqs. 13-20), DOAC and OAC, as pure single-observation functions."""
 
+from mqes_jax.config import M_FORMS, QUANTILE_CDFS, SHIFT_RULES, VARIANTS, ExplorationSettings
 from mqes_jax.exploration.mqes_step import (
     DIAGNOSTIC_KEYS,
-    M_FORMS,
     NORM_FLOOR,
-    QUANTILE_CDFS,
-    SHIFT_RULES,
-    VARIANTS,
     CriticStats,
-    ExplorationSettings,
     MQESTerms,
     critic_statistics,
     critic_stats_and_gradients,

@@ -76,30 +76,27 @@ What the formulas imply (tests/test_mqes_step.py asserts each)
 from __future__ import annotations
 
 import math
-from typing import Annotated, Callable, NamedTuple, Optional
+from collections.abc import Callable
+from typing import NamedTuple
 
 import chex
 import jax
 import jax.numpy as jnp
-from flax import struct
 from jax.scipy.special import log_ndtr, logsumexp
 
+from mqes_jax.config import (  # ExplorationSettings and its defaults live in config.py
+  DEFAULT_VARIANCE_EPS,
+  ExplorationSettings,
+)
 from mqes_jax.errors import UserError
-from mqes_jax.ranges import BOOLEAN, check_fields, field_ranges, integer, number, one_of, positive
+from mqes_jax.ranges import field_ranges
 
 Array = jax.Array
 QuantileFn = Callable[[Array], Array]
 
-VARIANTS = ("gaussian", "quantile")
-SHIFT_RULES = ("eq14", "eq13")
-QUANTILE_CDFS = ("smooth", "hard")
-M_FORMS = ("paper", "one")
 
 NORM_FLOOR = 1e-8
 """Floor of every norm the shift divides by: a zero gradient gives a zero shift, never NaN."""
-DEFAULT_VARIANCE_EPS = 1e-8
-"""eps inside sigma_ale = sqrt(var + eps): keeps sigma_ale and its gradient finite when N = 1 or
-all quantiles coincide."""
 
 DIAGNOSTIC_KEYS = ("shift_sigma_norm", "frac_negative_m", "sigma_epi", "sigma_ale", "phi", "g",
                    "cos_shift_grad")
@@ -115,56 +112,6 @@ def _check_choice(name: str, value) -> None:
     raise UserError(problem)
 
 
-@struct.dataclass
-class ExplorationSettings:
-  """Settings of the MQES / DOAC / OAC exploration step.
-
-  Float fields are pytree leaves (traced), so a vmapped grid over them compiles once; the other
-  fields are static (a change means a new compile). Call ``validate()`` before compiling.
-  """
-
-  exploration_ratio: Annotated[float, number(0)] = 0.8
-  """sqrt(2 kl_radius): Mahalanobis length of the shift, KL(pi_E||pi_T) <= kl_radius (Eqs. 12-14; Table 1: 0.8). Used by MQES and DOAC."""
-  beta: Annotated[float, number(0)] = 1.6
-  """Uncertainty ratio beta in Q_UB/Q_LB = mu_Z +- beta sigma_epi (Eqs. 16, 19; Table 1: 1.6). Used by MQES and DOAC."""
-  normaliser_c: Annotated[float, positive()] = 0.5
-  """Normalisation factor C in G = Phi / C (Eq. 11; Table 1: 0.5)."""
-  oac_beta_ub: Annotated[float, number(0)] = 4.66
-  """OAC only: beta_UB in Q_UB = mean(Q1, Q2) + beta_UB |Q1 - Q2| / 2 (microsoft/oac-explore's published setting 4.66)."""
-  oac_delta: Annotated[float, number(0)] = 23.53
-  """OAC only: KL radius delta, shift length sqrt(2 delta) (microsoft/oac-explore's published setting 23.53)."""
-  num_samples: Annotated[int, integer(1)] = struct.field(pytree_node=False, default=10)
-  """K, samples of Z* in the Monte Carlo estimate of Eq. 14 (not given in the paper)."""
-  variant: Annotated[str, one_of(*VARIANTS)] = struct.field(pytree_node=False, default="gaussian")
-  """Z^{pi_E}: "gaussian" = N(Q_LB, sigma_ale^2) (MQES_G, Eq. 19) or "quantile" = uniform over min_k z_ki (MQES_Q, Eq. 20)."""
-  shift_rule: Annotated[str, one_of(*SHIFT_RULES)] = struct.field(pytree_node=False, default="eq14")
-  """"eq14": mean of per-sample normalised shifts (Eq. 14, Alg. 1 line 7) or "eq13": normalise the mean of the v_k (Eq. 13)."""
-  quantile_cdf: Annotated[str, one_of(*QUANTILE_CDFS)] = struct.field(pytree_node=False,
-                                                                      default="smooth")
-  """Quantile variant's CDF of Z^{pi_E}: "smooth" = mean_i ndtr((z - zE_i) / h) or "hard" = empirical CDF (Eq. 20; our choice)."""
-  m_form: Annotated[str, one_of(*M_FORMS)] = struct.field(pytree_node=False, default="paper")
-  """"paper": m_i = log(G / sqrt(2 pi Sigma_ii)) + 1 (Eq. 13) or "one": m = 1, OAC's direction (Sec. 5.4.1)."""
-  use_z_sampling: Annotated[bool, BOOLEAN] = struct.field(pytree_node=False, default=True)
-  """True: sample Z* (Eq. 18) and follow g_Q + |eps| g_s; False: no Z* samples (K = 1, z* = Q_UB), gradient of Q_UB only (DOAC)."""
-  quantile_bandwidth: Annotated[float, positive()] = struct.field(pytree_node=False, default=1.06)
-  """Smooth quantile CDF bandwidth h = quantile_bandwidth * std_i(zE) * N^(-1/5) (Silverman's rule; our choice)."""
-  variance_eps: Annotated[float, positive()] = struct.field(pytree_node=False,
-                                                            default=DEFAULT_VARIANCE_EPS)
-  """eps in sigma_ale = sqrt(var_i zbar_i + eps) (Eq. 17) and in the spread of zE; keeps N = 1 finite."""
-
-  @property
-  def kl_radius(self):
-    """The paper's alpha (KL radius): exploration_ratio^2 / 2."""
-    return 0.5 * self.exploration_ratio**2
-
-  def validate(self) -> "ExplorationSettings":
-    """Checks every field against its declared range without compiling; raises ``UserError``
-    naming each bad value and the valid ones. Traced (float) fields are checked only when
-    concrete, so this also runs under jit."""
-    problems = check_fields(self)
-    if problems:
-      raise UserError("; ".join(problems))
-    return self
 
 
 # --------------------------------------------------------------------------------------------
@@ -230,7 +177,7 @@ def critic_stats_and_gradients(quantile_fn: QuantileFn, u: Array, beta, eps: flo
 # --------------------------------------------------------------------------------------------
 
 
-def z_star_noise(key: Optional[Array], settings: ExplorationSettings, dtype=jnp.float32) -> Array:
+def z_star_noise(key: Array | None, settings: ExplorationSettings, dtype=jnp.float32) -> Array:
   """|eps_k|, k = 1..K, of the half-normal Z* samples (Eq. 18). Zeros of shape [1] (z* = Q_UB)
   when ``use_z_sampling`` is False; the key is then unused and may be None."""
   if not settings.use_z_sampling:
@@ -393,7 +340,7 @@ def mqes_terms_from_noise(quantile_fn: QuantileFn, mu_t: Array, sigma_t: Array, 
                    sigma_e=sigma_t)
 
 
-def mqes_terms(quantile_fn: QuantileFn, mu_t: Array, sigma_t: Array, key: Optional[Array],
+def mqes_terms(quantile_fn: QuantileFn, mu_t: Array, sigma_t: Array, key: Array | None,
                settings: ExplorationSettings) -> MQESTerms:
   """The MQES step for one observation, with every intermediate quantity (``MQESTerms``).
 
@@ -421,7 +368,7 @@ def diagnostics(terms: MQESTerms) -> dict[str, Array]:
   }
 
 
-def mqes_shift(quantile_fn: QuantileFn, mu_t: Array, sigma_t: Array, key: Optional[Array],
+def mqes_shift(quantile_fn: QuantileFn, mu_t: Array, sigma_t: Array, key: Array | None,
                settings: ExplorationSettings) -> tuple[Array, dict[str, Array]]:
   """MQES exploration mean mu_E [A] and the scalar diagnostics dict for one observation.
 

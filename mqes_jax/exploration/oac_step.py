@@ -21,14 +21,14 @@ OAC (sigma_ale = sqrt(eps), Gaussian variant) phi = 1 and g = 1 / C whenever the
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import chex
 import jax.numpy as jnp
 
+from mqes_jax.config import ExplorationSettings
 from mqes_jax.exploration.mqes_step import (
     Array,
-    ExplorationSettings,
     MQESTerms,
     QuantileFn,
     diagnostics,
