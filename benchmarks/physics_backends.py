@@ -107,7 +107,7 @@ def loop_program(task: str, backend: str, seeds: int = 5, threads: int | None = 
   """The Table 3 program of ``task`` (4 algorithms x seeds x the task and its sparse variant)."""
   from mqes_jax.config import TrainConfig
   from mqes_jax.envs.sparse import sparse_name
-  from mqes_jax.runner import grid_members, member_inputs
+  from mqes_jax.members import grid_members, member_inputs
   from mqes_jax.train import make_trainer
 
   config = TrainConfig(task=task, algo=ALGOS[0], seeds=seeds, steps=1000, steps_per_epoch=100,

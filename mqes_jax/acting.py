@@ -109,6 +109,30 @@ def acting_params_from_state(config, obs_size: int, action_size: int, actor, cri
       exploration=_static_settings(config.exploration))
 
 
+def params_spec(trainer, num_members: int) -> dict:
+  """What restoring a run's acting params needs, written beside its checkpoints
+  (``run_folder.PARAMS_SPEC``) so that ``load_params`` builds no environment."""
+  return {"obs_size": trainer.task.obs_size, "action_size": trainer.task.action_size,
+          "hidden_sizes": list(trainer.config.hidden_sizes), "num_outputs": trainer.networks.num_outputs,
+          "behaviour_algos": list(trainer.behaviour_algos), "member_tasks": list(trainer.member_tasks),
+          "members": num_members}
+
+
+def _saved_params_spec(run_dir: Path, config, grid, members) -> dict:
+  """The run's params_spec.json; for a run folder written before it existed, the same built from
+  the run's trainer (which builds the task's environment)."""
+  from mqes_jax import run_folder
+
+  path = run_dir / run_folder.PARAMS_SPEC
+  if path.exists():
+    return json.loads(path.read_text())
+  from mqes_jax.members import behaviour_algos, member_tasks
+  from mqes_jax.train import make_trainer
+
+  trainer = make_trainer(config, behaviour_algos=behaviour_algos(grid), member_tasks=member_tasks(grid))
+  return params_spec(trainer, len(members))
+
+
 def load_params(run_dir, seed: int | None = None, point: dict | None = None) -> ActingParams:
   """``ActingParams`` of one member of a finished (or checkpointed) run; default: its first seed.
 
@@ -118,45 +142,27 @@ def load_params(run_dir, seed: int | None = None, point: dict | None = None) -> 
   """
   from mqes_jax import checkpoint
   from mqes_jax.config import TrainConfig
-  from mqes_jax.runner import (
-    GRID_ALGO,
-    GRID_TASK,
-    behaviour_algos,
-    grid_members,
-    member_inputs,
-    member_tasks,
-    traced_field_names,
-  )
-  from mqes_jax.train import make_trainer
+  from mqes_jax.members import grid_members, member_config, pick_member
 
   run_dir = Path(run_dir)
   record = json.loads((run_dir / "config.json").read_text())
   config, grid = TrainConfig.from_dict(record), record.get("grid") or None
   members = grid_members(config, grid)
-  seed_ids = list(dict.fromkeys(m["seed"] for m in members))
-  seed = seed_ids[0] if seed is None else seed
-  if seed not in seed_ids:
-    raise ValueError(f"seed {seed} is not in run {run_dir} (its seeds: {seed_ids})")
-  points = [dict(p) for p in grid or [{}]]
-  if point is None and len(points) > 1:
-    raise ValueError(f"run {run_dir} has a grid: give point= one of {points}")
-  chosen = [i for i, m in enumerate(members)
-            if m["seed"] == seed and all(m.get(k) == v for k, v in (point or {}).items())]
-  if len(chosen) != 1:
-    raise ValueError(f"point {point} does not pick one member of run {run_dir}; its grid points: {points}")
-  member = members[chosen[0]]
-  trainer = make_trainer(config, behaviour_algos=behaviour_algos(grid), member_tasks=member_tasks(grid))
-  like = jax.eval_shape(jax.vmap(trainer.init), *member_inputs(config, members))
-  params = checkpoint.restore_acting_params(run_dir, checkpoint.acting_params(like))
-  pick = lambda tree: jax.tree.map(lambda x: jnp.asarray(x[chosen[0]]), tree)
-  where = traced_field_names()
-  config = dataclasses.replace(
-      config, algo=member.get(GRID_ALGO, config.algo), task=member.get(GRID_TASK, config.task),
-      exploration=config.exploration.replace(**{k: v for k, v in member.items() if where.get(k) == "exploration"}))
+  index = pick_member(members, grid, seed, point, where=str(run_dir))
+  spec = _saved_params_spec(run_dir, config, grid, members)
+  if spec["members"] != len(members):
+    raise ValueError(f"{run_dir}: params_spec.json counts {spec['members']} members, config.json {len(members)}")
+  obs_size, action_size = spec["obs_size"], spec["action_size"]
+  nets = _networks(obs_size, action_size, tuple(spec["hidden_sizes"]), spec["num_outputs"])
+  keys = jax.random.split(jax.random.key(0), len(members))
+  like = {"actor": jax.eval_shape(jax.vmap(nets.actor_init), keys),
+          "critic": jax.eval_shape(jax.vmap(nets.critic_init), keys)}
+  params = checkpoint.restore_acting_params(run_dir, like)
+  pick = lambda tree: jax.tree.map(lambda x: jnp.asarray(x[index]), tree)
+  config = member_config(config, members[index])
   critic = pick(params["critic"])
-  if get_algorithm(config.algo).critic == "scalar" and trainer.networks.num_outputs > 1:
+  if get_algorithm(config.algo).critic == "scalar" and nets.num_outputs > 1:
     # a scalar member of a quantile program: its critic is output 0 of the padded head
-    scalar = make_networks(trainer.task.obs_size, trainer.task.action_size, config.hidden_sizes, 1)
+    scalar = _networks(obs_size, action_size, tuple(spec["hidden_sizes"]), 1)
     critic = slice_outputs(critic, jax.eval_shape(scalar.critic_init, jax.random.key(0)))
-  return acting_params_from_state(config, trainer.task.obs_size, trainer.task.action_size,
-                                  pick(params["actor"]), critic)
+  return acting_params_from_state(config, obs_size, action_size, pick(params["actor"]), critic)

@@ -153,7 +153,7 @@ def cmd_train(ns) -> int:
         file=sys.stderr)
   result = train_run(config, out, progress=not ns.no_progress,
                      log=lambda m: print(m, file=sys.stderr), overwrite=ns.overwrite)
-  summary = result["summary"]
+  summary = result.summary
   print(f"results: {out}/metrics.csv (per-epoch metrics), {out}/config.json, {out}/summary.json",
         file=sys.stderr)
   print(json.dumps(summary))

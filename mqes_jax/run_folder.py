@@ -25,7 +25,9 @@ from mqes_jax.errors import UserError
 
 LOCK = ".lock"
 REPLACED = ".replaced"
-RUN_FILES = ("config.json", "metrics.csv", "summary.json", "checkpoints")
+PARAMS_SPEC = "params_spec.json"
+"""The shapes of a run's acting params (``acting.params_spec``): loading them builds no environment."""
+RUN_FILES = ("config.json", PARAMS_SPEC, "metrics.csv", "summary.json", "checkpoints")
 """What a run writes; a folder holding any of them without a config.json is not taken over."""
 
 

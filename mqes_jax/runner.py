@@ -24,98 +24,47 @@ import jax.numpy as jnp
 import numpy as np
 
 from mqes_jax import replay_buffer, run_folder
+from mqes_jax.acting import params_spec
 from mqes_jax.atomic_files import atomic_write_text, remove_stale_temporaries
-from mqes_jax.config import TrainConfig, config_from_flat
-from mqes_jax.errors import UserError
+from mqes_jax.config import TrainConfig
+from mqes_jax.members import (  # grid_members, member_inputs: also imported from here
+    behaviour_algos,
+    grid_members,
+    member_inputs,
+    member_key,
+    member_name,
+    member_tasks,
+)
 from mqes_jax.train import NONFINITE_COUNTS, Trainer, make_trainer
 
 LEADING_COLUMNS = ("seed", "epoch", "env_steps", "eval_return", "train_return")
 
 
+@dataclasses.dataclass(frozen=True)
+class RunResult:
+  """What ``train_run`` returns."""
+
+  summary: dict | None
+  """summary.json's content; None when the run stopped before its last epoch (max_chunks, stop_at)."""
+  states: Any = None
+  """The members' final ``SeedState``s (leading member axis); None when skipped."""
+  rows: list[dict] = dataclasses.field(default_factory=list)
+  """metrics.csv's rows so far, one per member per epoch."""
+  trainer: Trainer | None = None
+  """The compiled program's ``Trainer``; None when skipped."""
+  skipped: bool = False
+  """True: the folder held this run, finished; nothing was recomputed."""
+  epoch: int = 0
+  """Epochs done, in all (a resumed run's earlier ones included)."""
+  epochs_run: int = 0
+  """Epochs run by this call."""
+  compile_s: float | None = None
+  """Seconds to build and compile the program (None when skipped)."""
+
+
 def seed_keys(config: TrainConfig) -> jax.Array:
   """Seed id i trains from jax.random.key(i), whatever the number of seeds run beside it."""
   return jnp.stack([jax.random.key(config.seed + i) for i in range(config.seeds)])
-
-
-def traced_field_names() -> dict[str, str]:
-  """Names a grid may vary (traced, so a grid shares one program), and where each lives."""
-  from mqes_jax.config import LearningHyperparams
-  from mqes_jax.exploration import ExplorationSettings
-
-  names = {f.name: "learning" for f in dataclasses.fields(LearningHyperparams)}
-  names |= {f.name: "exploration" for f in dataclasses.fields(ExplorationSettings)
-            if f.metadata.get("pytree_node", True)}
-  return names
-
-
-# A grid may also vary "algo": its members share the program and differ in the behaviour policy and
-# the critic's losses (``SeedState.behaviour_index``; scalar critics as output 0 of quantile ones).
-GRID_ALGO = "algo"
-# ... and "task", between a task and its sparse variant: they step one environment (the sparse one
-# keeps the dense reward), and members differ in the reward they learn from (``SeedState.task_index``).
-GRID_TASK = "task"
-
-
-def _named(points: Sequence[dict] | None, field: str) -> tuple[str, ...] | None:
-  names = [p[field] for p in points or [] if field in p]
-  if not names:
-    return None
-  if len(names) != len(points):
-    raise ValueError(f"grid field {field!r} must be set in every grid point or in none")
-  return tuple(dict.fromkeys(names))
-
-
-def behaviour_algos(points: Sequence[dict] | None) -> tuple[str, ...] | None:
-  """The algorithms that grid points (or members) name under "algo", in first-seen order (None:
-  they name none)."""
-  return _named(points, GRID_ALGO)
-
-
-def member_tasks(points: Sequence[dict] | None) -> tuple[str, ...] | None:
-  """The tasks that grid points (or members) name under "task", in first-seen order (None: none)."""
-  return _named(points, GRID_TASK)
-
-
-def grid_members(config: TrainConfig, grid: Sequence[dict] | None = None) -> list[dict]:
-  """The vmapped members of a run: every grid point x every seed, as labels {"seed": id, **point}."""
-  from mqes_jax.train import check_behaviour_algos, check_member_tasks
-
-  valid = traced_field_names()
-  for point in grid or []:
-    for name in point:
-      if name not in valid and name not in (GRID_ALGO, GRID_TASK):
-        raise ValueError(f"grid field {name!r} is not a traced hyperparameter; valid: "
-                         f"{', '.join([*valid, GRID_ALGO, GRID_TASK])}")
-  for point in grid or []:  # every grid value in its field's range, as a config's
-    try:
-      config_from_flat({k: v for k, v in point.items() if k in valid}, config).validate()
-    except ValueError as e:
-      raise UserError(f"grid point {json.dumps(point)}: {e}") from None
-  names = behaviour_algos(grid)
-  if names:
-    check_behaviour_algos(config.algo, names)
-  tasks = member_tasks(grid)
-  if tasks:
-    check_member_tasks(config.task, tasks)
-  return [{"seed": config.seed + i, **point} for point in (grid or [{}]) for i in range(config.seeds)]
-
-
-def member_inputs(config: TrainConfig, members: Sequence[dict]):
-  """Keys and per-member traced settings, stacked along the member axis."""
-  where = traced_field_names()
-
-  def settings(m, group, base):
-    return base.replace(**{k: v for k, v in m.items() if where.get(k) == group})
-
-  stack = lambda trees: jax.tree.map(lambda *x: jnp.stack([jnp.asarray(v, jnp.float32) for v in x]), *trees)
-  keys = jnp.stack([jax.random.key(m["seed"]) for m in members])
-  learning = stack([settings(m, "learning", config.learning) for m in members])
-  exploration = stack([settings(m, "exploration", config.exploration) for m in members])
-  names = behaviour_algos(members) or (config.algo,)  # the order make_trainer's behaviour_algos get
-  index = jnp.asarray([names.index(m.get(GRID_ALGO, config.algo)) for m in members], jnp.int32)
-  tasks = member_tasks(members) or (config.task,)  # and its member_tasks
-  task_index = jnp.asarray([tasks.index(m.get(GRID_TASK, config.task)) for m in members], jnp.int32)
-  return keys, learning, exploration, index, task_index
 
 
 def make_chunk_fn(trainer: Trainer, chunk_epochs: int, mesh: jax.sharding.Mesh | None = None):
@@ -284,12 +233,6 @@ def folder_conflict(config: TrainConfig, out_dir, grid: Sequence[dict] | None = 
   return run_folder.conflict(Path(out_dir), _run_record(config, grid), _default_record())
 
 
-def member_name(member: dict) -> str:
-  """"seed 3", or "seed 3 (learning_rate=0.1)" for a grid point's member."""
-  point = ", ".join(f"{k}={v}" for k, v in member.items() if k != "seed")
-  return f"seed {member['seed']}" + (f" ({point})" if point else "")
-
-
 def _count(v) -> int:
   """A metrics.csv count cell as an int: 0 when missing or NaN (a row that counted nothing)."""
   return int(v) if isinstance(v, (int, float)) and not math.isnan(v) else 0
@@ -303,15 +246,15 @@ def diverged_members(rows: Sequence[dict], members: Sequence[dict]) -> list[dict
     counts = {k: r.get(k) for k in NONFINITE_COUNTS}
     if not any(_count(v) > 0 for v in counts.values()):
       continue
-    key = json.dumps({k: r[k] for k in members[0]})
+    key = member_key(r, members[0])
     entry = found.setdefault(key, {**{k: r[k] for k in members[0]}, "epoch": r["epoch"],
                                    **{k: 0 for k in NONFINITE_COUNTS}})
     entry["epoch"] = min(entry["epoch"], r["epoch"])
     for k, v in counts.items():
       entry[k] += _count(v)
-  order = [json.dumps(m) for m in members]
+  order = [member_key(m, members[0]) for m in members]
   return sorted(found.values(),
-                key=lambda e: order.index(json.dumps({k: e[k] for k in members[0]})))
+                key=lambda e: order.index(member_key(e, members[0])))
 
 
 def divergence_warning(entry: dict) -> str:
@@ -348,7 +291,7 @@ def _read_rows(path: Path, last_epoch: int) -> list[dict]:
 def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = True, log=print,
               resume: bool = True, checkpoint_every_s: float | None = 300.0, devices=None,
               max_chunks: int | None = None, grid: Sequence[dict] | None = None,
-              stop_at: float | None = None, overwrite: bool = False) -> dict[str, Any]:
+              stop_at: float | None = None, overwrite: bool = False) -> RunResult:
   """Trains ``config.seeds`` seeds of one configuration as one program; writes to ``out_dir``:
   config.json, metrics.csv (rewritten atomically after each chunk), orbax checkpoints, summary.json.
 
@@ -393,16 +336,16 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
 
 
 def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, progress: bool, log,
-                     checkpoint_every_s, devices, max_chunks, stop_at) -> dict[str, Any]:
+                     checkpoint_every_s, devices, max_chunks, stop_at) -> RunResult:
   """``train_run`` in a folder that is this run's alone: empty, or holding this very run."""
   from mqes_jax import checkpoint
 
   record = _run_record(config, grid)
   if (out / "summary.json").exists():
     log(f"{out}: already finished; skipping")
-    return {"summary": json.loads((out / "summary.json").read_text()), "states": None,
-            "rows": _read_rows(out / "metrics.csv", config.num_epochs), "trainer": None, "skipped": True,
-            "epoch": config.num_epochs, "epochs_run": 0}
+    return RunResult(summary=json.loads((out / "summary.json").read_text()),
+                     rows=_read_rows(out / "metrics.csv", config.num_epochs), skipped=True,
+                     epoch=config.num_epochs, epochs_run=0)
 
   trainer = make_trainer(config, behaviour_algos=behaviour_algos(grid), member_tasks=member_tasks(grid))
   n = len(members)
@@ -427,6 +370,10 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
     if jax.process_index() == 0:
       atomic_write_text(out / "config.json", json.dumps(record, indent=2) + "\n")
 
+  if jax.process_index() == 0 and not (out / run_folder.PARAMS_SPEC).exists():
+    spec = params_spec(trainer, n)  # load_params restores from it without building the task
+    atomic_write_text(out / run_folder.PARAMS_SPEC, json.dumps(spec, indent=2) + "\n")
+
   chunk_epochs = config.chunk_epochs
   chunk = make_chunk_fn(trainer, chunk_epochs, mesh)
   compiled = chunk.lower(states, jnp.int32(0)).compile()
@@ -440,7 +387,7 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
   t_run, last_save = time.perf_counter(), time.perf_counter()
   steps_run, chunks_run, epoch = 0, 0, first_epoch
   # members whose divergence has been reported (before a resume too: one warning per member)
-  warned = {json.dumps({k: e[k] for k in members[0]}) for e in diverged_members(rows, members)}
+  warned = {member_key(e, members[0]) for e in diverged_members(rows, members)}
   chunk_s = 0.0  # the longest chunk so far: the next one is assumed to take as long
   while epoch < config.num_epochs and (max_chunks is None or chunks_run < max_chunks):
     if stop_at is not None and agreed(time.time() + chunk_s > stop_at):
@@ -458,8 +405,8 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
     new_rows = metrics_rows(metrics, members, epoch)
     rows.extend(new_rows)
     for entry in diverged_members(new_rows, members):
-      if json.dumps({k: entry[k] for k in members[0]}) not in warned:
-        warned.add(json.dumps({k: entry[k] for k in members[0]}))
+      if member_key(entry, members[0]) not in warned:
+        warned.add(member_key(entry, members[0]))
         log(divergence_warning(entry))
     if jax.process_index() == 0:
       atomic_write_text(out / "metrics.csv", rows_to_csv(rows))
@@ -482,19 +429,19 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
   if epoch < config.num_epochs:  # stopped on purpose (max_chunks, stop_at): keep the newest state
     if checkpoint.latest_epoch(out) != epoch:
       checkpoint.save(out, epoch, states)
-    return {"summary": None, "states": states, "rows": rows, "trainer": trainer, "skipped": False,
-            "compile_s": compile_s, "epoch": epoch, "epochs_run": epoch - first_epoch}
+    return RunResult(summary=None, states=states, rows=rows, trainer=trainer, compile_s=compile_s,
+                     epoch=epoch, epochs_run=epoch - first_epoch)
 
   final = {}
   for r in rows:
     if r["eval_return"] == r["eval_return"]:  # not NaN
-      final[json.dumps({k: r[k] for k in members[0]})] = r["eval_return"]
+      final[member_key(r, members[0])] = r["eval_return"]
   summary = {
       "task": "+".join(trainer.member_tasks),  # e.g. "ant+sparse_ant" for a paired program
       "algo": "+".join(trainer.behaviour_algos),
       "seeds": [m["seed"] for m in members],
       **({"grid": [{k: v for k, v in m.items() if k != "seed"} for m in members]} if grid else {}),
-      "final_eval_return": [final.get(json.dumps(m)) for m in members],
+      "final_eval_return": [final.get(member_key(m, members[0])) for m in members],
       # members with a non-finite loss, Q-value or transition, and the first epoch it happened
       "diverged": diverged_members(rows, members),
       "env_steps_per_seed": config.steps,
@@ -511,5 +458,5 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
         + "; ".join(member_name({k: e[k] for k in members[0]}) for e in summary["diverged"]))
   if jax.process_index() == 0:
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
-  return {"summary": summary, "states": states, "rows": rows, "trainer": trainer, "skipped": False,
-          "compile_s": compile_s, "epoch": epoch, "epochs_run": epoch - first_epoch}
+  return RunResult(summary=summary, states=states, rows=rows, trainer=trainer, compile_s=compile_s,
+                   epoch=epoch, epochs_run=epoch - first_epoch)

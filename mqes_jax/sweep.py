@@ -110,7 +110,7 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
       raise ValueError(f"{path}: grid.{k} must be a non-empty list, got {v!r}")
   grid = tuple(dict(zip(grid_spec, values)) for values in itertools.product(*grid_spec.values())) if grid_spec else ()
 
-  from mqes_jax.runner import GRID_ALGO, GRID_TASK, grid_members
+  from mqes_jax.members import GRID_ALGO, GRID_TASK, grid_members, shared_program_grid
 
   for field, where in ((GRID_ALGO, "algorithms in 'algos'"), (GRID_TASK, "tasks in 'tasks'")):
     if field in grid_spec:
@@ -163,9 +163,7 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
     config = task_config(task_group[0], group)
     cell_grid = grid
     if len(task_group) > 1 or len(group) > 1:  # members labelled by what varies among them
-      labels = [({GRID_TASK: t} if len(task_group) > 1 else {}) | ({GRID_ALGO: a} if len(group) > 1 else {})
-                for t in task_group for a in group]
-      cell_grid = tuple({**p, **label} for p in (grid or ({},)) for label in labels)
+      cell_grid = shared_program_grid(grid, task_group, group)
     cells.append(Cell("+".join(task_group), "+".join(group), config, cell_grid))
   for cell in cells:  # checked here, before anything compiles
     if cell.grid:
@@ -181,7 +179,8 @@ def check_devices(sweep: Sweep) -> None:
   checked for every cell before the first compiles (ValueError)."""
   import jax
 
-  from mqes_jax.runner import grid_members, seed_mesh
+  from mqes_jax.members import grid_members
+  from mqes_jax.runner import seed_mesh
 
   if jax.process_count() > 1:
     for cell in sweep.cells:
@@ -246,16 +245,16 @@ def _run_cells(sweep: Sweep, progress: bool, log, checkpoint_every_s, stop_at, o
     result = train_run(cell.config, sweep.out / cell.task / cell.algo, progress=progress, log=log,
                        grid=list(cell.grid) or None, checkpoint_every_s=checkpoint_every_s,
                        stop_at=stop_at, overwrite=overwrite)
-    summaries.append(result["summary"])
+    summaries.append(result.summary)
     # Only the steps this call ran count toward the rate; those done before it (all of a finished
     # cell's, a resumed cell's first epochs) are not left to do.
     epoch_steps = cell.config.steps_per_epoch * cell.config.seeds * max(1, len(cell.grid))
-    total -= (result["epoch"] - result["epochs_run"]) * epoch_steps
-    steps_done += result["epochs_run"] * epoch_steps
-    if not result.get("skipped"):
-      compile_s = float(result.get("compile_s") or 0.0)
-    if result["summary"] is None:  # stopped at the deadline: say so, so a log's last lines never read as a finished cell
-      log(f"{cell.name}: not finished, stopped at {result['epoch'] * cell.config.steps_per_epoch:,} of "
+    total -= (result.epoch - result.epochs_run) * epoch_steps
+    steps_done += result.epochs_run * epoch_steps
+    if not result.skipped:
+      compile_s = float(result.compile_s or 0.0)
+    if result.summary is None:  # stopped at the deadline: say so, so a log's last lines never read as a finished cell
+      log(f"{cell.name}: not finished, stopped at {result.epoch * cell.config.steps_per_epoch:,} of "
           f"{cell.config.steps:,} steps, checkpointed (run the sweep again to resume it)")
     elapsed = time.perf_counter() - t0
     rate = steps_done / elapsed if steps_done else float("nan")

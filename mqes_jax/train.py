@@ -32,12 +32,11 @@ from mqes_jax.envs import (
   EpisodeState,
   Task,
   Transition,
-  check_task_name,
   make_task,
   physics_group_size,
 )
-from mqes_jax.envs.sparse import reward_variants
 from mqes_jax.envs.time_limit import canonical
+from mqes_jax.members import check_behaviour_algos, check_member_tasks
 from mqes_jax.networks import (
   Networks,
   make_networks,
@@ -160,28 +159,6 @@ def _with_eval_return(metrics, eval_return):
   """The epoch's metrics in their column order: training metrics, eval_return, env_steps."""
   out = {k: v for k, v in metrics.items() if k != "env_steps"}
   return {**out, "eval_return": eval_return, "env_steps": metrics["env_steps"]}
-
-
-def check_behaviour_algos(algo: str, behaviour_algos) -> tuple[str, ...]:
-  """The algorithms whose members one program runs (default: ``algo`` alone), checked."""
-  names = tuple(behaviour_algos or (algo,))
-  for name in names:
-    get_algorithm(name)
-  if len(set(names)) != len(names):
-    raise ValueError(f"behaviour algorithms repeat: {names}")
-  return names
-
-
-def check_member_tasks(task: str, member_tasks) -> tuple[tuple[str, ...], str, tuple[bool, ...]]:
-  """The tasks whose members one program runs (default: ``task`` alone), the task whose environment
-  steps them, and per task whether its reward is that environment's dense reward; checked."""
-  names = tuple(member_tasks or (task,))
-  for name in names:
-    check_task_name(name)
-  if task not in names:
-    raise ValueError(f"the run's task {task!r} must be one of its members' tasks {list(names)}")
-  env_task, dense = reward_variants(names)
-  return names, env_task, dense
 
 
 def map_in_groups(f: Callable, xs, group: int | None):

@@ -27,7 +27,7 @@ def runs(tmp_path_factory):
 
 @pytest.mark.parametrize("algo", ["oac", "doac", "mqes_g", "mqes_q"])
 def test_short_runs_have_finite_losses_and_log_diagnostics(runs, algo):
-  rows = runs[algo][1]["rows"]
+  rows = runs[algo][1].rows
   learning = [r for r in rows if r["epoch"] > BASE.warmup_epochs]
   assert learning
   for r in learning:
@@ -46,9 +46,9 @@ def test_short_runs_have_finite_losses_and_log_diagnostics(runs, algo):
 @pytest.mark.slow
 def test_mqes_with_zero_exploration_ratio_is_exactly_dsac(tmp_path):
   cfg = dataclasses.replace(BASE, steps=300, seeds=1)
-  dsac = train_run(dataclasses.replace(cfg, algo="dsac"), tmp_path / "dsac", progress=False)["rows"]
+  dsac = train_run(dataclasses.replace(cfg, algo="dsac"), tmp_path / "dsac", progress=False).rows
   zero = dataclasses.replace(cfg, algo="mqes_g", exploration=cfg.exploration.replace(exploration_ratio=0.0))
-  mqes = train_run(zero, tmp_path / "mqes", progress=False)["rows"]
+  mqes = train_run(zero, tmp_path / "mqes", progress=False).rows
   for a, b in zip(dsac, mqes):
     for k in ("eval_return", "train_return", "critic_loss", "actor_loss", "alpha"):
       assert a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]), (k, a[k], b[k])
@@ -101,6 +101,32 @@ def test_load_params_picks_seeds_and_refuses_unknown(runs):
     mqes_jax.load_params(run_dir, seed=9)
 
 
+def test_load_params_builds_no_environment(runs, tmp_path, monkeypatch):
+  import shutil
+
+  from mqes_jax import envs, train
+  from mqes_jax.envs import tasks
+
+  run_dir = runs["mqes_g"][0]
+  assert (run_dir / "params_spec.json").exists()
+
+  def no_task(*a, **k):
+    raise AssertionError("load_params built an environment")
+
+  for module in (train, envs, tasks):
+    monkeypatch.setattr(module, "make_task", no_task)
+  p = mqes_jax.load_params(run_dir, seed=1)
+  monkeypatch.undo()
+  # a run folder from before params_spec.json: the same params, by building the task
+  old = tmp_path / "old"
+  shutil.copytree(run_dir, old)
+  (old / "params_spec.json").unlink()
+  q = mqes_jax.load_params(old, seed=1)
+  assert (p.obs_size, p.action_size, p.hidden_sizes, p.num_outputs) == (
+      q.obs_size, q.action_size, q.hidden_sizes, q.num_outputs)
+  jax.tree.map(np.testing.assert_array_equal, (p.actor, p.critic), (q.actor, q.critic))
+
+
 def test_mqes_action_refuses_scalar_critics(runs):
   params = mqes_jax.load_params(runs["oac"][0])
   with pytest.raises(ValueError, match="quantile critics"):
@@ -111,9 +137,9 @@ def _assert_members_follow_own_runs(merged, runs, algos, keys):
   """Each member of the merged run follows its algorithm's own run (to float precision: the batched
   program rounds differently)."""
   for algo in algos:
-    alone = runs[algo][1]["rows"]
+    alone = runs[algo][1].rows
     for seed in (0, 1):
-      a = [r for r in merged["rows"] if r["algo"] == algo and r["seed"] == seed]
+      a = [r for r in merged.rows if r["algo"] == algo and r["seed"] == seed]
       b = [r for r in alone if r["seed"] == seed]
       assert len(a) == len(b) == BASE.num_epochs
       for k in keys:
@@ -129,11 +155,11 @@ def test_algorithms_as_members_of_one_program_match_their_own_runs(runs, tmp_pat
 
   grid = [{"algo": "mqes_g"}, {"algo": "dsac"}, {"algo": "mqes_q"}]
   merged = train_run(dataclasses.replace(BASE, algo="dsac"), tmp_path / "merged", progress=False, grid=grid)
-  assert merged["trainer"].behaviour_algos == ("mqes_g", "dsac", "mqes_q")
-  np.testing.assert_array_equal(merged["states"].behaviour_index, [0, 0, 1, 1, 2, 2])
+  assert merged.trainer.behaviour_algos == ("mqes_g", "dsac", "mqes_q")
+  np.testing.assert_array_equal(merged.states.behaviour_index, [0, 0, 1, 1, 2, 2])
   _assert_members_follow_own_runs(merged, runs, ("mqes_g", "mqes_q"),
                                   ("eval_return", "train_return", "critic_loss", "shift_sigma_norm", "phi"))
-  dsac_rows = [r for r in merged["rows"] if r["algo"] == "dsac"]
+  dsac_rows = [r for r in merged.rows if r["algo"] == "dsac"]
   assert all(r["shift_sigma_norm"] != r["shift_sigma_norm"] for r in dsac_rows)  # no shift: NaN diagnostics
   cells = report.load_cells(tmp_path / "merged")
   assert sorted((c.task, c.algo, c.label) for c in cells) == [
@@ -142,13 +168,13 @@ def test_algorithms_as_members_of_one_program_match_their_own_runs(runs, tmp_pat
   # acting params of one member: its own algorithm and parameters
   p = mqes_jax.load_params(tmp_path / "merged", seed=1, point={"algo": "mqes_q"})
   assert p.algo == "mqes_q"
-  jax.tree.map(lambda a, b: np.testing.assert_array_equal(a, b[5]), p.actor, merged["states"].actor_params)
+  jax.tree.map(lambda a, b: np.testing.assert_array_equal(a, b[5]), p.actor, merged.states.actor_params)
   with pytest.raises(ValueError, match="has a grid: give point="):
     mqes_jax.load_params(tmp_path / "merged")
   # in chunks of 2 epochs, interrupted after the first and resumed: the same metrics, bit for bit
   cfg = dataclasses.replace(BASE, algo="dsac", epochs_per_chunk=2)
   first = train_run(cfg, tmp_path / "resumed", progress=False, grid=grid, max_chunks=1, checkpoint_every_s=0)
-  assert first["summary"] is None
+  assert first.summary is None
   train_run(cfg, tmp_path / "resumed", progress=False, grid=grid)
   assert (tmp_path / "resumed" / "metrics.csv").read_text() == (tmp_path / "merged" / "metrics.csv").read_text()
 
@@ -161,11 +187,11 @@ def test_scalar_critic_algorithms_as_members_of_a_quantile_program_match_their_o
   runs = {**runs, "sac": (None, train_run(dataclasses.replace(BASE, algo="sac"), tmp_path / "sac", progress=False))}
   grid = [{"algo": "oac"}, {"algo": "mqes_g"}, {"algo": "sac"}]
   merged = train_run(dataclasses.replace(BASE, algo="oac"), tmp_path / "mixed", progress=False, grid=grid)
-  assert merged["trainer"].networks.num_outputs == BASE.num_quantiles
+  assert merged.trainer.networks.num_outputs == BASE.num_quantiles
   keys = ("eval_return", "train_return", "critic_loss", "actor_loss", "q_mean", "alpha")
   _assert_members_follow_own_runs(merged, runs, ("sac",), keys)  # a sac run logs no shift diagnostics
   _assert_members_follow_own_runs(merged, runs, ("oac", "mqes_g"), (*keys, "shift_sigma_norm"))
-  head = jax.tree.leaves(merged["states"].critic_params)  # oac and sac members: columns 1.. of the head are zero
+  head = jax.tree.leaves(merged.states.critic_params)  # oac and sac members: columns 1.. of the head are zero
   scalar = np.asarray([0, 1, 4, 5])
   assert any(leaf.shape[-1] == BASE.num_quantiles and np.all(leaf[scalar, ..., 1:] == 0)
              and np.any(leaf[2:4, ..., 1:] != 0) for leaf in head)
@@ -204,26 +230,26 @@ def test_a_task_and_its_sparse_variant_as_members_of_one_program_match_their_own
   grid = [{"task": "sparse_point_mass"}, {"task": "point_mass"}]
   cfg = dataclasses.replace(BASE, algo="mqes_g")
   merged = train_run(cfg, tmp_path / "paired", progress=False, grid=grid)
-  assert merged["trainer"].member_tasks == ("sparse_point_mass", "point_mass")
-  np.testing.assert_array_equal(merged["states"].task_index, [0, 0, 1, 1])
-  assert (merged["summary"]["task"], merged["summary"]["algo"]) == ("sparse_point_mass+point_mass", "mqes_g")
+  assert merged.trainer.member_tasks == ("sparse_point_mass", "point_mass")
+  np.testing.assert_array_equal(merged.states.task_index, [0, 0, 1, 1])
+  assert (merged.summary["task"], merged.summary["algo"]) == ("sparse_point_mass+point_mass", "mqes_g")
   for task, alone in runs.items():
     for seed in (0, 1):
-      a = [r for r in merged["rows"] if r["task"] == task and r["seed"] == seed]
-      b = [r for r in alone["rows"] if r["seed"] == seed]
+      a = [r for r in merged.rows if r["task"] == task and r["seed"] == seed]
+      b = [r for r in alone.rows if r["seed"] == seed]
       assert len(a) == len(b) == BASE.num_epochs
       for k in ("eval_return", "train_return", "critic_loss", "actor_loss", "shift_sigma_norm"):
         np.testing.assert_allclose([r[k] for r in a], [r[k] for r in b], rtol=1e-4, atol=1e-4, err_msg=(task, k))
-  sparse_evals = np.array([r["eval_return"] for r in sparse_alone["rows"]])
+  sparse_evals = np.array([r["eval_return"] for r in sparse_alone.rows])
   assert np.all((sparse_evals >= 0) & (sparse_evals <= BASE.episode_length))  # an indicator's return
   assert sorted((c.task, c.algo, c.label) for c in report.load_cells(tmp_path / "paired")) == [
       ("point_mass", "mqes_g", "mqes_g"), ("sparse_point_mass", "mqes_g", "mqes_g")]
   p = mqes_jax.load_params(tmp_path / "paired", seed=1, point={"task": "sparse_point_mass"})
-  jax.tree.map(lambda a, b: np.testing.assert_array_equal(a, b[1]), p.actor, merged["states"].actor_params)
+  jax.tree.map(lambda a, b: np.testing.assert_array_equal(a, b[1]), p.actor, merged.states.actor_params)
   # evaluation stepped with training (one environment call for both) gives the same numbers
   overlapped = train_run(dataclasses.replace(cfg, overlap_evaluation=True), tmp_path / "overlap", progress=False,
                          grid=grid)
-  for a, b in zip(overlapped["rows"], merged["rows"]):
+  for a, b in zip(overlapped.rows, merged.rows):
     for k in ("eval_return", "train_return", "critic_loss"):
       np.testing.assert_allclose(a[k], b[k], rtol=1e-4, atol=1e-4, err_msg=k)
 

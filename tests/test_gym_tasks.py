@@ -121,7 +121,7 @@ def mujoco_run(tmp_path_factory):
 def test_resume_on_the_mujoco_backend_equals_uninterrupted_bit_exact(mujoco_run, tmp_path):
   full_dir, _ = mujoco_run
   first = train_run(SMALL, tmp_path, progress=False, max_chunks=1, checkpoint_every_s=0)
-  assert first["summary"] is None
+  assert first.summary is None
   train_run(SMALL, tmp_path, progress=False)
   assert (tmp_path / "metrics.csv").read_text() == (full_dir / "metrics.csv").read_text()
 
@@ -130,9 +130,9 @@ def test_resume_on_the_mujoco_backend_equals_uninterrupted_bit_exact(mujoco_run,
 def test_member_of_a_vmapped_mujoco_run_equals_its_single_run(mujoco_run, tmp_path):
   _, full = mujoco_run
   single = train_run(dataclasses.replace(SMALL, seeds=1, seed=4), tmp_path, progress=False)
-  vm = [r for r in full["rows"] if r["seed"] == 4]
-  assert len(vm) == len(single["rows"]) == SMALL.num_epochs
-  for a, b in zip(vm, single["rows"]):
+  vm = [r for r in full.rows if r["seed"] == 4]
+  assert len(vm) == len(single.rows) == SMALL.num_epochs
+  for a, b in zip(vm, single.rows):
     for k in ("eval_return", "critic_loss", "train_return"):
       np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-5, err_msg=f"{k} at epoch {a['epoch']}")
     assert a["physics_unstable"] == b["physics_unstable"] == 0

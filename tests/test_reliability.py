@@ -29,7 +29,7 @@ from mqes_jax.envs import task_names
 from mqes_jax.errors import UserError
 from mqes_jax.exploration import ExplorationSettings
 from mqes_jax.ranges import field_ranges
-from mqes_jax.runner import grid_members, train_run
+from mqes_jax.runner import RunResult, grid_members, train_run
 
 # As tests/test_sweep.py's CFG, so that the two files share compiled programs in the cache.
 CFG = TrainConfig(task="point_mass", algo="sac", steps=900, warmup_steps=200, hidden_sizes=(16, 16),
@@ -202,7 +202,7 @@ def drawn_flags(draw):
 def test_command_line_settings_are_checked_before_compiling(drawn):
   argv, bad = drawn
   calls, err = [], io.StringIO()
-  fake = lambda c, *a, **k: calls.append(c) or {"summary": {}}
+  fake = lambda c, *a, **k: calls.append(c) or RunResult(summary={})
   with mock.patch("mqes_jax.runner.train_run", side_effect=fake), contextlib.redirect_stderr(err), \
        contextlib.redirect_stdout(io.StringIO()):
     code = cli.main(["train", *argv, "--out", "/nonexistent/run"])
@@ -388,7 +388,7 @@ def _data_file(run: Path, epoch: int) -> Path:
 @pytest.mark.parametrize("damage", ["truncate", "flip"])
 def test_damaged_newest_checkpoint_falls_back_to_the_previous_one(damage, uninterrupted, tmp_path):
   first = train_run(CFG, tmp_path, progress=False, max_chunks=2, checkpoint_every_s=0)
-  assert first["summary"] is None and checkpoint.all_epochs(tmp_path) == [3, 6]  # two kept
+  assert first.summary is None and checkpoint.all_epochs(tmp_path) == [3, 6]  # two kept
   f = _data_file(tmp_path, 6)
   data = bytearray(f.read_bytes())
   if damage == "truncate":
@@ -404,7 +404,7 @@ def test_damaged_newest_checkpoint_falls_back_to_the_previous_one(damage, uninte
   assert said[0].endswith("trying the previous one (epoch 3)")
   assert ("checksum" in said[0]) == (damage == "flip")
   assert f"resuming {tmp_path} from epoch 3" in logs
-  assert second["summary"] is not None
+  assert second.summary is not None
   assert (tmp_path / "metrics.csv").read_text() == (uninterrupted / "metrics.csv").read_text()
   assert (tmp_path / checkpoint.UNREADABLE / "6").is_dir()  # set aside, not deleted
 

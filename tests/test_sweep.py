@@ -32,19 +32,19 @@ def uninterrupted(tmp_path_factory):
 @pytest.mark.slow
 def test_resume_equals_uninterrupted_bit_exact(uninterrupted, tmp_path):
   first = train_run(CFG, tmp_path, progress=False, max_chunks=1, checkpoint_every_s=0)
-  assert first["summary"] is None and not (tmp_path / "summary.json").exists()
+  assert first.summary is None and not (tmp_path / "summary.json").exists()
   second = train_run(CFG, tmp_path, progress=False)
-  assert not second["skipped"]
+  assert not second.skipped
   assert (tmp_path / "metrics.csv").read_text() == (uninterrupted / "metrics.csv").read_text()
   third = train_run(CFG, tmp_path, progress=False)
-  assert third["skipped"]  # finished: nothing recomputed
+  assert third.skipped  # finished: nothing recomputed
 
 
 @pytest.mark.slow
 def test_sharded_over_four_devices_equals_one_device(uninterrupted, tmp_path):
   assert jax.device_count() == 4, "tests/conftest.py simulates 4 host devices"
   one = train_run(CFG, tmp_path, progress=False, devices=jax.devices()[:1])
-  assert one["summary"]["devices"] == 1
+  assert one.summary["devices"] == 1
   # Per-device batches of 1 seed vs one batch of 4 change matmul shapes, hence float rounding:
   # equal to float precision, not bitwise.
   read = lambda p: list(csv.DictReader((p / "metrics.csv").read_text().splitlines()))
@@ -141,7 +141,7 @@ def test_grid_of_traced_settings_runs_as_members(tmp_path):
   cfg = dataclasses.replace(CFG, algo="mqes_g", seeds=2, steps=300, num_quantiles=5)
   grid = [{"exploration_ratio": 0.0}, {"exploration_ratio": 0.8}]
   result = train_run(cfg, tmp_path, progress=False, grid=grid)
-  rows = result["rows"]
+  rows = result.rows
   assert {(r["seed"], r["exploration_ratio"]) for r in rows} == {(s, g) for s in (0, 1) for g in (0.0, 0.8)}
   shift = {g: [r["shift_sigma_norm"] for r in rows if r["exploration_ratio"] == g and r["epoch"] > 2] for g in (0.0, 0.8)}
   assert max(shift[0.0]) == 0.0 and min(shift[0.8]) > 0.0
@@ -291,7 +291,7 @@ def test_deadline_stops_after_a_whole_chunk_checkpointed_and_resumes_bit_exact(u
   monkeypatch.setattr(runner, "time", types.SimpleNamespace(time=fake_time, perf_counter=real_time.perf_counter))
   logs = []
   first = train_run(CFG, tmp_path, progress=False, stop_at=100.0, log=logs.append)
-  assert first["summary"] is None and len(first["rows"]) == CFG.chunk_epochs * CFG.seeds
+  assert first.summary is None and len(first.rows) == CFG.chunk_epochs * CFG.seeds
   # without a progress bar the log keeps each chunk's time per sequential step (device runs' logs)
   assert [line.split(":")[0] for line in logs if "ms per step" in line] == [
       f"epochs 0-{CFG.chunk_epochs}" + (" (warm-up)" if CFG.chunk_epochs <= CFG.warmup_epochs else "")]
@@ -329,8 +329,8 @@ def test_a_cell_whose_compile_would_end_past_the_deadline_is_not_started(tmp_pat
   def fake_train_run(config, out, **kwargs):
     started.append(config.algo)
     now[0] += 100.0
-    return {"summary": {"compile_s": 100.0}, "skipped": False, "compile_s": 100.0,
-            "epoch": config.num_epochs, "epochs_run": config.num_epochs}
+    return runner.RunResult(summary={"compile_s": 100.0}, skipped=False, compile_s=100.0,
+                            epoch=config.num_epochs, epochs_run=config.num_epochs)
 
   monkeypatch.setattr(sweep_module, "time", types.SimpleNamespace(time=clock, perf_counter=clock))
   monkeypatch.setattr(runner, "train_run", fake_train_run)
@@ -360,7 +360,7 @@ def test_a_cell_stopped_at_the_deadline_is_logged_as_not_finished(tmp_path, monk
 
   def fake_train_run(config, out, **kwargs):
     now[0] += 100.0
-    return {"summary": None, "skipped": False, "compile_s": 10.0, "epoch": 5, "epochs_run": 3}
+    return runner.RunResult(summary=None, skipped=False, compile_s=10.0, epoch=5, epochs_run=3)
 
   monkeypatch.setattr(sweep_module, "time", types.SimpleNamespace(time=lambda: now[0], perf_counter=lambda: now[0]))
   monkeypatch.setattr(runner, "train_run", fake_train_run)

@@ -27,10 +27,10 @@ def _final_eval(rows, last=5):
 @pytest.mark.parametrize("algo, num_envs", [("sac", 1), ("dsac", 1), ("sac", 4)])
 def test_learns_point_mass_past_threshold(algo, num_envs, tmp_path):
   result = train_run(TrainConfig(algo=algo, seeds=1, num_envs=num_envs, **LEARN), tmp_path, progress=False)
-  final, first = _final_eval(result["rows"])
+  final, first = _final_eval(result.rows)
   assert first < -70.0, first  # the untrained policy really is bad
   assert final > LEARNING_THRESHOLD, (algo, final)
-  losses = [r["critic_loss"] for r in result["rows"] if r["critic_loss"] == r["critic_loss"]]
+  losses = [r["critic_loss"] for r in result.rows if r["critic_loss"] == r["critic_loss"]]
   assert np.all(np.isfinite(losses)) and len(losses) > 0
 
 
@@ -46,24 +46,24 @@ def vmapped_run(tmp_path_factory):
 @pytest.mark.slow
 def test_seed_of_vmapped_run_equals_single_run(vmapped_run, tmp_path):
   single = train_run(dataclasses.replace(SMALL, seeds=1, seed=5), tmp_path, progress=False)
-  vm = [r for r in vmapped_run["rows"] if r["seed"] == 5]
-  assert len(vm) == len(single["rows"]) == SMALL.num_epochs
-  for a, b in zip(vm, single["rows"]):
+  vm = [r for r in vmapped_run.rows if r["seed"] == 5]
+  assert len(vm) == len(single.rows) == SMALL.num_epochs
+  for a, b in zip(vm, single.rows):
     for k in ("eval_return", "critic_loss", "train_return"):
       np.testing.assert_allclose(a[k], b[k], rtol=1e-5, atol=1e-5, err_msg=k)
 
 
 def test_different_seeds_give_different_runs(vmapped_run):
-  rows = vmapped_run["rows"]
+  rows = vmapped_run.rows
   by_seed = {s: [r["eval_return"] for r in rows if r["seed"] == s] for s in (4, 5, 6)}
   assert by_seed[4] != by_seed[5] and by_seed[5] != by_seed[6]
 
 
 def test_warmup_then_one_update_per_step(vmapped_run):
-  states = vmapped_run["states"]
+  states = vmapped_run.states
   np.testing.assert_array_equal(states.env_steps, SMALL.steps)
   np.testing.assert_array_equal(states.grad_steps, SMALL.steps - SMALL.warmup_epochs * SMALL.steps_per_epoch)
-  rows = [r for r in vmapped_run["rows"] if r["seed"] == 4]
+  rows = [r for r in vmapped_run.rows if r["seed"] == 4]
   warm = SMALL.warmup_epochs
   assert all(r["critic_loss"] != r["critic_loss"] for r in rows[:warm])  # NaN: no updates
   assert all(np.isfinite(r["critic_loss"]) for r in rows[warm:])
@@ -144,12 +144,12 @@ def test_overlapped_evaluation_equals_the_separate_loop(vmapped_run, tmp_path):
   # The same run with each epoch's evaluation stepped during the next epoch's training steps (and
   # the chunk's last one after it): same training, same evaluations, epoch for epoch.
   overlapped = train_run(dataclasses.replace(SMALL, overlap_evaluation=True), tmp_path, progress=False)
-  assert len(overlapped["rows"]) == len(vmapped_run["rows"]) == SMALL.num_epochs * SMALL.seeds
-  for a, b in zip(vmapped_run["rows"], overlapped["rows"]):
+  assert len(overlapped.rows) == len(vmapped_run.rows) == SMALL.num_epochs * SMALL.seeds
+  for a, b in zip(vmapped_run.rows, overlapped.rows):
     assert (a["seed"], a["epoch"], a["env_steps"]) == (b["seed"], b["epoch"], b["env_steps"])
     for k in ("critic_loss", "actor_loss", "train_return", "eval_return"):
       np.testing.assert_allclose(b[k], a[k], rtol=1e-5, atol=1e-6, err_msg=f"{k} at epoch {a['epoch']}")
-  assert all(np.isfinite(r["eval_return"]) for r in overlapped["rows"])
+  assert all(np.isfinite(r["eval_return"]) for r in overlapped.rows)
 
 
 def test_overlapped_evaluation_needs_episodes_within_an_epoch():
@@ -170,7 +170,7 @@ def multi_env_run(tmp_path_factory):
 
 @pytest.mark.slow
 def test_num_envs_steps_each_environment_then_as_many_gradient_steps(multi_env_run):
-  states = multi_env_run["states"]
+  states = multi_env_run.states
   cfg = MULTI_ENV
   np.testing.assert_array_equal(states.env_steps, cfg.steps)
   np.testing.assert_array_equal(states.grad_steps, cfg.steps - cfg.warmup_epochs * cfg.steps_per_epoch)
@@ -187,7 +187,7 @@ def test_num_envs_steps_each_environment_then_as_many_gradient_steps(multi_env_r
   assert not chained[:, ends].any()
   # the environments are not copies of one another: four different initial states per seed
   assert all(len({tuple(np.round(o, 6)) for o in obs[s, 0]}) == cfg.num_envs for s in range(cfg.seeds))
-  rows = [r for r in multi_env_run["rows"] if r["seed"] == cfg.seed]
+  rows = [r for r in multi_env_run.rows if r["seed"] == cfg.seed]
   assert [r["env_steps"] for r in rows] == [cfg.steps_per_epoch * (e + 1) for e in range(cfg.num_epochs)]
   assert all(np.isfinite(r["critic_loss"]) for r in rows[cfg.warmup_epochs:])
 
@@ -195,8 +195,8 @@ def test_num_envs_steps_each_environment_then_as_many_gradient_steps(multi_env_r
 @pytest.mark.slow
 def test_num_envs_overlapped_evaluation_equals_the_separate_loop(multi_env_run, tmp_path):
   separate = train_run(MULTI_ENV, tmp_path, progress=False)
-  assert len(separate["rows"]) == len(multi_env_run["rows"]) == MULTI_ENV.num_epochs * MULTI_ENV.seeds
-  for a, b in zip(separate["rows"], multi_env_run["rows"]):
+  assert len(separate.rows) == len(multi_env_run.rows) == MULTI_ENV.num_epochs * MULTI_ENV.seeds
+  for a, b in zip(separate.rows, multi_env_run.rows):
     for k in ("critic_loss", "train_return", "eval_return"):
       np.testing.assert_allclose(b[k], a[k], rtol=1e-5, atol=1e-6, err_msg=f"{k} at epoch {a['epoch']}")
 

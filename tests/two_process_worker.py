@@ -33,5 +33,5 @@ assert not unreadable, f"process {pid}: {len(unreadable)} model arrays on anothe
 config = TrainConfig.from_dict(json.loads(config_json))
 result = train_run(config, out, progress=False, stop_at=time.time() + 1e6 if pid == 0 else 0.0,
                    checkpoint_every_s=None if pid == 0 else 0)
-assert result["summary"] is not None, f"process {pid} stopped early"
+assert result.summary is not None, f"process {pid} stopped early"
 print(f"process {pid} done", flush=True)

@@ -24,6 +24,6 @@ for name in sys.argv[1:] or RUNS:
   task, algo, grid = RUNS[name]
   r = train_run(dataclasses.replace(cfg, task=task, algo=algo), f"/tmp/mb/{name}", progress=False, resume=False,
                 grid=grid, checkpoint_every_s=None, log=lambda m: None)
-  s = r["summary"]
+  s = r.summary
   print(name, "members", len(s["final_eval_return"]), "compile_s", s["compile_s"], "run_s", s["run_s"],
         "env_steps/s", s["env_steps_per_s"], flush=True)
