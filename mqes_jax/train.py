@@ -16,7 +16,8 @@ environment calls, which is what a latency-bound GPU step costs.
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -27,10 +28,22 @@ from mqes_jax import losses, replay_buffer
 from mqes_jax.algorithms import get_algorithm
 from mqes_jax.behaviour import make_behaviour_policy
 from mqes_jax.config import TrainConfig
-from mqes_jax.envs import EpisodeState, Task, Transition, check_task_name, make_task, physics_group_size
-from mqes_jax.envs.sparse import reward_variants
+from mqes_jax.envs import (
+  EpisodeState,
+  Task,
+  Transition,
+  make_task,
+  physics_group_size,
+)
 from mqes_jax.envs.time_limit import canonical
-from mqes_jax.networks import Networks, make_networks, pad_outputs, sample_tanh_gaussian, squashed_sample
+from mqes_jax.members import check_behaviour_algos, check_member_tasks
+from mqes_jax.networks import (
+  Networks,
+  make_networks,
+  pad_outputs,
+  sample_tanh_gaussian,
+  squashed_sample,
+)
 
 
 @struct.dataclass
@@ -146,28 +159,6 @@ def _with_eval_return(metrics, eval_return):
   """The epoch's metrics in their column order: training metrics, eval_return, env_steps."""
   out = {k: v for k, v in metrics.items() if k != "env_steps"}
   return {**out, "eval_return": eval_return, "env_steps": metrics["env_steps"]}
-
-
-def check_behaviour_algos(algo: str, behaviour_algos) -> tuple[str, ...]:
-  """The algorithms whose members one program runs (default: ``algo`` alone), checked."""
-  names = tuple(behaviour_algos or (algo,))
-  for name in names:
-    get_algorithm(name)
-  if len(set(names)) != len(names):
-    raise ValueError(f"behaviour algorithms repeat: {names}")
-  return names
-
-
-def check_member_tasks(task: str, member_tasks) -> tuple[tuple[str, ...], str, tuple[bool, ...]]:
-  """The tasks whose members one program runs (default: ``task`` alone), the task whose environment
-  steps them, and per task whether its reward is that environment's dense reward; checked."""
-  names = tuple(member_tasks or (task,))
-  for name in names:
-    check_task_name(name)
-  if task not in names:
-    raise ValueError(f"the run's task {task!r} must be one of its members' tasks {list(names)}")
-  env_task, dense = reward_variants(names)
-  return names, env_task, dense
 
 
 def map_in_groups(f: Callable, xs, group: int | None):
@@ -316,8 +307,8 @@ def make_trainer(config: TrainConfig, task: Task | None = None, behaviour_algos=
     log_alpha = optax.apply_updates(state.log_alpha, updates)
 
     target_critic_params = optax.incremental_update(critic_params, state.target_critic_params, hp.tau)
-    metrics = dict(critic_loss=critic_loss, actor_loss=actor_loss, alpha=alpha,
-                   entropy=-jnp.mean(log_prob), q_mean=q_mean)
+    metrics = {"critic_loss": critic_loss, "actor_loss": actor_loss, "alpha": alpha,
+                 "entropy": -jnp.mean(log_prob), "q_mean": q_mean}
     state = state.replace(
         actor_params=actor_params, critic_params=critic_params, target_critic_params=target_critic_params,
         log_alpha=log_alpha, actor_opt_state=actor_opt_state, critic_opt_state=critic_opt_state,

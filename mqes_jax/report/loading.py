@@ -15,16 +15,13 @@ from typing import Any
 import numpy as np
 
 from mqes_jax import paper_results
+from mqes_jax.field_names import PHYSICS_FIELDS
 
 IGNORED_CONFIG_FIELDS = frozenset({"seed", "seeds", "epochs_per_chunk", "overlap_evaluation", "out",
                                    "out_dir"})
 """Config fields that never distinguish cells: runs differing only in these are merged (seeds
 pooled)."""
 
-
-PHYSICS_FIELDS = ("physics_iterations", "physics_ls_iterations")
-"""``mqes_jax.config.PHYSICS_FIELDS``, spelled here so that the report imports no JAX (a test keeps
-them equal)."""
 
 PROTOCOL_FIELDS = {"num_envs": 1}
 """Settings that change the paper's protocol (with its value): named in the task like the
