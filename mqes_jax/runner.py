@@ -335,6 +335,15 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
                             max_chunks, stop_at)
 
 
+def _chunk_line(config: TrainConfig, epoch: int, chunk_s: float) -> str:
+  """The log line of the chunk that started at ``epoch`` and took ``chunk_s``."""
+  end = epoch + config.chunk_epochs
+  per_step = 1e3 * chunk_s / (config.chunk_epochs * config.iterations_per_epoch)
+  return (f"epochs {epoch}-{end}{' (warm-up)' if end <= config.warmup_epochs else ''}: "
+          f"{chunk_s:.1f}s, {per_step:.2f} ms per step"
+          + (f" (of {config.num_envs} environments each)" if config.num_envs > 1 else ""))
+
+
 def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, progress: bool, log,
                      checkpoint_every_s, devices, max_chunks, stop_at) -> RunResult:
   """``train_run`` in a folder that is this run's alone: empty, or holding this very run."""
@@ -399,9 +408,7 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
     this_chunk_s = time.perf_counter() - t_chunk
     chunk_s = max(chunk_s, this_chunk_s)
     if not progress:  # logs (e.g. a device run's) keep the time of one sequential step, chunk by chunk
-      log(f"epochs {epoch}-{epoch + chunk_epochs}{' (warm-up)' if epoch + chunk_epochs <= config.warmup_epochs else ''}: "
-          f"{this_chunk_s:.1f}s, {1e3 * this_chunk_s / (chunk_epochs * config.iterations_per_epoch):.2f} ms per step"
-          + (f" (of {config.num_envs} environments each)" if config.num_envs > 1 else ""))
+      log(_chunk_line(config, epoch, this_chunk_s))
     new_rows = metrics_rows(metrics, members, epoch)
     rows.extend(new_rows)
     for entry in diverged_members(new_rows, members):
@@ -432,10 +439,8 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
     return RunResult(summary=None, states=states, rows=rows, trainer=trainer, compile_s=compile_s,
                      epoch=epoch, epochs_run=epoch - first_epoch)
 
-  final = {}
-  for r in rows:
-    if r["eval_return"] == r["eval_return"]:  # not NaN
-      final[member_key(r, members[0])] = r["eval_return"]
+  # each member's last evaluation (rows are in epoch order; NaN: no evaluation that epoch)
+  final = {member_key(r, members[0]): r["eval_return"] for r in rows if not math.isnan(r["eval_return"])}
   summary = {
       "task": "+".join(trainer.member_tasks),  # e.g. "ant+sparse_ant" for a paired program
       "algo": "+".join(trainer.behaviour_algos),
