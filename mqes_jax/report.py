@@ -675,14 +675,10 @@ def _has_paper(algo: str, tasks: Iterable[str]) -> bool:
   return any(paper_results.paper_value(t, algo) is not None for t in tasks)
 
 
-def write_tables(results: list[dict], out: Path, last_epochs: int, bootstrap: int, seed: int,
-                 iqm_method: str) -> dict[str, Path]:
-  tasks = sorted({r["task"] for r in results}, key=_task_rank)
-  groups = _column_groups(results)
-  by_key = {(r["task"], r["label"]): r for r in results}
+def _wide_table(tasks: list[str], groups, by_key: dict) -> tuple[list[str], list[dict]]:
+  """results.csv's columns and rows: one row per task, one column group per cell (+ the paper's
+  value per algorithm)."""
   paper_label = paper_results.LABEL
-
-  # --- results.csv: one row per task, one column group per cell (+ the paper's value per algo)
   columns = ["task", "paper_task", "paper_budget"]
   for algo, labels in groups:
     for label in labels:
@@ -702,6 +698,17 @@ def write_tables(results: list[dict], out: Path, last_epochs: int, bootstrap: in
       if p is not None:
         row[f"{algo}:{paper_label}:mean"], row[f"{algo}:{paper_label}:std"] = p
     rows.append(row)
+  return columns, rows
+
+
+def write_tables(results: list[dict], out: Path, last_epochs: int, bootstrap: int, seed: int,
+                 iqm_method: str) -> dict[str, Path]:
+  tasks = sorted({r["task"] for r in results}, key=_task_rank)
+  groups = _column_groups(results)
+  by_key = {(r["task"], r["label"]): r for r in results}
+  paper_label = paper_results.LABEL
+
+  columns, rows = _wide_table(tasks, groups, by_key)
   paths = {"results_csv": out / "results.csv"}
   _write_csv(paths["results_csv"], columns, rows)
 
