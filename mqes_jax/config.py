@@ -21,6 +21,7 @@ from typing import Annotated, Any
 from flax import struct
 
 from mqes_jax.envs.physics import PHYSICS_BACKENDS
+from mqes_jax.envs.tasks import DEFAULT_EPISODE_LENGTH  # defined by the envs layer, below this one
 from mqes_jax.errors import UserError
 from mqes_jax.field_names import PHYSICS_FIELDS
 from mqes_jax.ranges import BOOLEAN, check_fields, integer, named, number, one_of, positive
@@ -138,7 +139,7 @@ class TrainConfig:
   """Number of seeds, run as one vmapped program."""
   seed: Annotated[int, integer(0)] = 0
   """First seed id; seed ids are seed, seed+1, ..., each with its own key jax.random.key(id)."""
-  episode_length: Annotated[int, integer(1)] = 100
+  episode_length: Annotated[int, integer(1)] = DEFAULT_EPISODE_LENGTH
   """Time limit of an episode (paper: 100). Truncation is bootstrapped through, not terminal."""
   steps_per_epoch: Annotated[int, integer(1)] = 100
   """Environment steps (= gradient steps) between evaluations (paper: 100); counted over all of a seed's num_envs environments."""
