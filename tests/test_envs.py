@@ -91,5 +91,5 @@ def test_physics_solver_override_reaches_the_stepped_model():
   assert fast_text.count("stablehlo.while") < default_text.count("stablehlo.while")
   assert "dense<50> : tensor<i32>" in default_text  # the line search's trip count
   assert "dense<50> : tensor<i32>" not in fast_text
-  with pytest.raises(ValueError, match="no MJX model"):
+  with pytest.raises(ValueError, match="no MuJoCo model"):
     make_task("point_mass", physics_iterations=1)

@@ -285,7 +285,8 @@ def test_members_stepped_in_groups_follow_their_own_runs(runs, tmp_path, monkeyp
   with pytest.raises(ValueError, match="unknown task 'hoper'"):
     physics_group_size("hoper", 11)
   groups = []
-  monkeypatch.setattr(train_module, "physics_group_size", lambda name, envs: groups.append(envs) or 4)
+  monkeypatch.setattr(train_module, "physics_group_size",
+                      lambda name, envs, **_: groups.append(envs) or 4)
   grid = [{"algo": "mqes_g"}, {"algo": "dsac"}, {"algo": "mqes_q"}]
   for overlap in (False, True):
     cfg = dataclasses.replace(BASE, algo="dsac", overlap_evaluation=overlap)
