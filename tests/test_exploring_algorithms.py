@@ -54,6 +54,7 @@ def test_mqes_with_zero_exploration_ratio_is_exactly_dsac(tmp_path):
       assert a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]), (k, a[k], b[k])
 
 
+@pytest.mark.slow
 def test_mqes_action_api(runs):
   run_dir = runs["mqes_q"][0]
   params = mqes_jax.load_params(run_dir)

@@ -252,6 +252,7 @@ def test_sweep_files_are_range_checked_and_name_the_file(tmp_path):
 # ------------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_user_errors_are_one_line_with_exit_code_2(tmp_path, subprocess_env):
   env = subprocess_env()
   a_file = tmp_path / "a_file"
@@ -404,7 +405,8 @@ def _damage(run: Path, epoch: int, damage: str) -> None:
   f.write_bytes(bytes(data))
 
 
-@pytest.mark.parametrize("damage", ["truncate", "flip", "digest"])
+@pytest.mark.parametrize("damage", ["truncate", pytest.param("flip", marks=pytest.mark.slow),
+                                    pytest.param("digest", marks=pytest.mark.slow)])
 def test_damaged_newest_checkpoint_falls_back_to_the_previous_one(damage, uninterrupted, tmp_path):
   first = train_run(CFG, tmp_path, progress=False, max_chunks=2, checkpoint_every_s=0)
   assert first.summary is None and checkpoint.all_epochs(tmp_path) == [3, 6]  # two kept
@@ -423,6 +425,7 @@ def test_damaged_newest_checkpoint_falls_back_to_the_previous_one(damage, uninte
   assert (tmp_path / checkpoint.UNREADABLE / "6").is_dir()  # set aside, not deleted
 
 
+@pytest.mark.slow
 def test_no_readable_checkpoint_is_refused_saying_how_to_start_afresh(tmp_path, subprocess_env):
   train_run(CFG, tmp_path, progress=False, max_chunks=2, checkpoint_every_s=0)
   for epoch in (3, 6):
@@ -511,6 +514,7 @@ def test_non_finite_transitions_are_counted_and_not_stored():
   assert np.isfinite(np.asarray(states.buffer.data.obs)).all()
 
 
+@pytest.mark.slow
 def test_diverged_run_is_warned_listed_and_reported(tmp_path, subprocess_env):
   out = tmp_path / "run"
   done = _mqes("train", *CFG_FLAGS, "--learning-rate", "1e6", "--out", str(out), "--no-progress",
