@@ -106,6 +106,9 @@ DIVERGENCE_METRICS = ("critic_loss", "actor_loss", "q_mean")
 NONFINITE_COUNTS = ("nonfinite_updates", "nonfinite_transitions")
 """Per-epoch counts (metrics.csv columns): gradient steps with a non-finite DIVERGENCE_METRICS
 value, and environment transitions with a NaN or inf (left out of the replay buffer)."""
+EPOCH_COUNTS = (*NONFINITE_COUNTS, "physics_unstable")
+"""Step metrics summed over an epoch rather than averaged (``physics_unstable``: simulations the
+physics backend flagged unstable, reported by the Gymnasium tasks only)."""
 
 
 def _adam():
@@ -478,12 +481,9 @@ def _epoch_metrics(m: dict, env_steps) -> dict:
   """An epoch's metrics from its steps' (stacked over the epoch's loop iterations)."""
   done = m.pop("done")
   returns = m.pop("episode_return")
-  unstable = m.pop("physics_unstable", None)
-  counts = {k: jnp.sum(m.pop(k), dtype=jnp.int32) for k in NONFINITE_COUNTS}
+  counts = {k: jnp.sum(m.pop(k)).astype(jnp.int32) for k in EPOCH_COUNTS if k in m}
   episodes = jnp.sum(done)
   metrics = {k: jnp.mean(v) for k, v in m.items()} | counts
-  if unstable is not None:
-    metrics["physics_unstable"] = jnp.sum(unstable).astype(jnp.int32)
   # Mean return of the training episodes that ended in this epoch (NaN if none did).
   metrics["train_return"] = jnp.where(episodes > 0, jnp.sum(done * returns) / jnp.maximum(episodes, 1), jnp.nan)
   metrics["train_episodes"] = episodes.astype(jnp.int32)

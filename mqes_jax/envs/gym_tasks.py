@@ -201,8 +201,8 @@ def _standup_reward(before, after, ctrl, m):
 
 
 # -- Pusher-v5 -------------------------------------------------------------------------------------
-def _body(r, m, name, field="xpos"):
-  return r[field][m.body_ids[name]]
+def _body(r, m, name):
+  return r["xpos"][m.body_ids[name]]
 
 
 def _pusher_observe(r, m):

@@ -34,7 +34,7 @@ class TaskSpec:
   """Physics backends that can step it, the default first (empty: no physics engine)."""
 
   @property
-  def mjx(self) -> bool:
+  def has_model(self) -> bool:
     """Whether the task steps a MuJoCo model whose solver settings apply."""
     return bool(self.backends)
 
@@ -70,9 +70,9 @@ def check_task_name(name: str) -> None:
 def check_physics_task(name: str) -> None:
   """Raises a ValueError unless the task steps a MuJoCo model (the solver settings apply to it)."""
   check_task_name(name)
-  if not _TASKS[name].mjx:
+  if not _TASKS[name].has_model:
     raise ValueError(f"task {name!r} has no MuJoCo model, so physics_iterations and physics_ls_iterations do not "
-                     f"apply; tasks with one: {', '.join(n for n in task_names() if _TASKS[n].mjx)}")
+                     f"apply; tasks with one: {', '.join(n for n in task_names() if _TASKS[n].has_model)}")
 
 
 def task_backend(name: str, physics: str | None) -> str | None:
@@ -83,9 +83,12 @@ def task_backend(name: str, physics: str | None) -> str | None:
     return spec.backends[0] if spec.backends else None
   check_backend(physics)
   if physics not in spec.backends:
-    hint = {"Brax": f"; the Gymnasium version of this task runs on both (gym_{name.removeprefix('sparse_')})"
-            if name.startswith(("sparse_", "stochastic_")) or f"gym_{name}" in _TASKS else "",
-            "Gymnasium": " (its model uses MuJoCo's PGS solver, which MJX does not implement)"}.get(spec.source, "")
+    gym_name = f"gym_{name}"  # gym_hopper, gym_sparse_hopper, gym_stochastic_ant, ...
+    hint = ""
+    if spec.source == "Brax" and gym_name in _TASKS:
+      hint = f"; its Gymnasium version runs on both ({gym_name})"
+    elif spec.source == "Gymnasium":
+      hint = " (its model uses MuJoCo's PGS solver, which MJX does not implement)"
     raise ValueError(f"task {name!r} cannot run on physics={physics!r}; its backends: "
                      f"{', '.join(spec.backends) or 'none (no physics engine)'}{hint}")
   return physics

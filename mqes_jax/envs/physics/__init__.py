@@ -22,7 +22,6 @@ from __future__ import annotations
 from typing import Any, NamedTuple
 
 import jax
-import jax.numpy as jnp
 from flax import struct
 
 PHYSICS_BACKENDS = ("mjx", "mujoco")
@@ -101,7 +100,3 @@ def field_shapes(model, names) -> dict[str, tuple[int, ...]]:
   data = mujoco.MjData(model)
   return {n: tuple(getattr(data, n).shape) for n in names}
 
-
-def zeros_readout(shapes: dict) -> Readout:
-  hi = {n: jnp.zeros(s, jnp.float32) for n, s in shapes.items()}
-  return Readout(hi=hi, lo=dict(hi))

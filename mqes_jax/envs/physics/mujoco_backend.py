@@ -139,11 +139,11 @@ class _HostBatches:
         for name in self.post_constraint:
           out[name][i] = getattr(data, name)
 
-    # MuJoCo's calls release the GIL; small batches stay serial
+    # small batches stay serial; larger ones are split over the batch's threads
     workers = min(batch.nthread, n // 8)
     if workers > 1:
-      if self._pool is None or self._pool._max_workers < workers:
-        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=workers)
+      if self._pool is None:  # as many workers as any batch has threads
+        self._pool = concurrent.futures.ThreadPoolExecutor(self.threads or os.cpu_count() or 1)
       list(self._pool.map(run, np.array_split(np.arange(n), workers)))
     else:
       run(range(n))
