@@ -158,7 +158,9 @@ class TrainConfig:
   eval_episodes: Annotated[int, integer(1)] = 10
   """Deterministic evaluation episodes per evaluation."""
   eval_every: Annotated[int, integer(1)] = 1
-  """Evaluate every this many epochs."""
+  """Evaluate every this many epochs (see eval_final_epochs for the epochs evaluated whatever it says)."""
+  eval_final_epochs: Annotated[int, integer(0)] = 0
+  """The last this many epochs are each evaluated, whatever eval_every says. Table 3's score of a seed is the mean of its last 10 evaluations, so eval_every = 10 with eval_final_epochs = 10 gives the score from exactly the evaluations of a run that evaluates every epoch (same policies, same keys: the schedule changes no number of the run), with a tenth of the evaluation steps before the window; the curves get every eval_every-th epoch. Evaluating never changes training, so either way the training is the same."""
   overlap_evaluation: Annotated[bool, BOOLEAN] = False
   """Step each epoch's evaluation episodes alongside the next epoch's training steps (one env call per step for both) instead of in a loop of their own: the same evaluations (same policy, same keys) and the same training, in about half the sequential steps. Worth it where a step is latency-bound (a GPU); needs episode_length <= steps_per_epoch."""
   physics_iterations: Annotated[int | None, integer(1, optional=True)] = None

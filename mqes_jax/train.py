@@ -491,6 +491,14 @@ def _epoch_metrics(m: dict, env_steps) -> dict:
   return metrics
 
 
+def evaluation_due(config: TrainConfig, epoch_index):
+  """Whether epoch ``epoch_index``'s policy is evaluated: every ``eval_every``-th epoch, and each
+  of the last ``eval_final_epochs``. Its key is drawn either way, so the schedule changes no other
+  number of the run."""
+  return (((epoch_index + 1) % config.eval_every == 0)
+          | (epoch_index >= config.num_epochs - config.eval_final_epochs))
+
+
 def epoch_steps(loop: Loop, state: SeedState, epoch_index, pending: PendingEvaluation | None):
   """One epoch of training steps; if ``pending`` is given, its evaluation episodes are stepped in
   the same loop iterations (one env call per step for both).
@@ -528,7 +536,7 @@ def epoch_steps(loop: Loop, state: SeedState, epoch_index, pending: PendingEvalu
   metrics = _epoch_metrics(m, state.env_steps)
   key, k_eval = jax.random.split(state.key)
   state = state.replace(key=key)
-  own = PendingEvaluation(state.actor_params, k_eval, (epoch_index + 1) % config.eval_every == 0)
+  own = PendingEvaluation(state.actor_params, k_eval, evaluation_due(config, epoch_index))
   pending_result = None
   if pending is not None:
     pending_result = jnp.where(pending.due, evaluation.eval_result(episodes_in_flight), jnp.nan)

@@ -152,6 +152,23 @@ def test_overlapped_evaluation_equals_the_separate_loop(vmapped_run, tmp_path):
   assert all(np.isfinite(r["eval_return"]) for r in overlapped.rows)
 
 
+def test_thinned_evaluation_keeps_the_final_window_bit_for_bit(vmapped_run, tmp_path):
+  # Every 4th epoch, plus each of the last 2: the evaluations made are those of the run that
+  # evaluates every epoch (same policies, same keys), bit for bit, and training is untouched.
+  thinned = train_run(dataclasses.replace(SMALL, eval_every=4, eval_final_epochs=2), tmp_path,
+                      progress=False)
+  assert len(thinned.rows) == len(vmapped_run.rows) == SMALL.num_epochs * SMALL.seeds
+  due = {4, SMALL.num_epochs - 1, SMALL.num_epochs}  # metrics.csv counts epochs from 1
+  for full, thin in zip(vmapped_run.rows, thinned.rows):
+    assert (full["seed"], full["epoch"]) == (thin["seed"], thin["epoch"])
+    if thin["epoch"] in due:
+      assert thin["eval_return"] == full["eval_return"], thin["epoch"]
+    else:
+      assert np.isnan(thin["eval_return"]) and np.isfinite(full["eval_return"]), thin["epoch"]
+    for k in ("critic_loss", "actor_loss", "train_return", "q_mean"):
+      assert np.array_equal(thin[k], full[k], equal_nan=True), (k, thin["epoch"])
+
+
 def test_overlapped_evaluation_needs_episodes_within_an_epoch():
   with pytest.raises(ValueError, match="episode_length <= steps_per_epoch.*episode_length=200"):
     dataclasses.replace(SMALL, overlap_evaluation=True, episode_length=200).validate()
