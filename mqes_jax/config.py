@@ -21,7 +21,8 @@ from typing import Annotated, Any
 from flax import struct
 
 from mqes_jax.envs.physics import PHYSICS_BACKENDS
-from mqes_jax.envs.tasks import DEFAULT_EPISODE_LENGTH  # defined by the envs layer, below this one
+# defined by the envs layer, below this one
+from mqes_jax.envs.tasks import DEFAULT_EPISODE_LENGTH, GYM_VERSIONS, SPARSE_THRESHOLDS
 from mqes_jax.errors import UserError
 from mqes_jax.field_names import PHYSICS_FIELDS
 from mqes_jax.ranges import BOOLEAN, check_fields, integer, named, number, one_of, positive
@@ -171,8 +172,10 @@ class TrainConfig:
   """Physics backend that steps the task's MuJoCo model: `mujoco` (MuJoCo C in float64 on the host's cores, called from inside the compiled loop; equals Gymnasium's own environment) or `mjx` (MuJoCo XLA, float32, on the device). None: the task's default, mujoco for the gym_* tasks and mjx for Brax's (which run on mjx only). `mqes-jax tasks` lists each task's backends."""
   physics_threads: Annotated[int | None, integer(1, optional=True)] = None
   """Host threads of the mujoco backend's thread pool. None: all cores."""
-  gym_model: Annotated[str, one_of("v5", "v4")] = "v5"
-  """Model XML of the gym_* tasks: v5 (Gymnasium's current one) or v4 (the model the paper's v2 tasks used, where v5 changed it: Walker2d's foot friction, Pusher's object density)."""
+  gym_version: Annotated[str, one_of(*GYM_VERSIONS)] = "v5"
+  """Definition of the gym_* tasks: "v5", Gymnasium's current environments (equal to gymnasium.make("<Task>-v5")), or "v2", gym's v2 environments that the paper ran, as far as Gymnasium's files allow: the alive bonus on every step (the terminal one too), contact forces read as zero in observations and costs (mujoco-py 2.x left cfrc_ext zero; no post-constraint pass), Pusher's distances before the step, and v2's Walker2d and Pusher models. Observations keep v5's sizes (the entries v5 dropped were always zero). docs/gym_tasks.md lists the differences."""
+  sparse_thresholds: Annotated[str | None, one_of(*SPARSE_THRESHOLDS, optional=True)] = None
+  """Thresholds of the sparse tasks: "paper" (Table 2's values, on the same per-step quantity) or "calibrated" (the paper's rule re-run on our tasks, envs/sparse_thresholds.json). None: the task's own, paper for gym_sparse_* and calibrated for Brax's sparse tasks."""
   epochs_per_chunk: Annotated[int, integer(1)] = 10
   """Epochs per compiled host call (metrics are written after each); rounded down to a divisor of the epoch count."""
   learning: LearningHyperparams = LearningHyperparams()
@@ -253,6 +256,10 @@ class TrainConfig:
   @classmethod
   def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
     d = {k: v for k, v in d.items() if k != "grid"}  # a run record may carry its grid beside the config
+    if d.get("gym_model", "v5") != "v5":  # an older setting: the v2-era XML with v5's functions
+      raise UserError(f"gym_model={d['gym_model']!r} is no longer a setting; gym_version = \"v2\" "
+                      "runs the paper's v2 tasks, models included")
+    d.pop("gym_model", None)
     d["learning"] = LearningHyperparams(**d.get("learning", {}))
     d["exploration"] = ExplorationSettings(**d.get("exploration", {}))
     if "hidden_sizes" in d:

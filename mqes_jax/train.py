@@ -596,7 +596,8 @@ def make_loop(config: TrainConfig, task: Task | None = None, behaviour_algos=Non
   if task is not None and len(member_tasks) > 1:
     raise ValueError("a given Task serves one task; leave task=None for member_tasks")
   task = task or make_task(env_task, config.episode_length, config.physics_iterations,
-                           config.physics_ls_iterations, config.physics, config.physics_threads, config.gym_model)
+                           config.physics_ls_iterations, config.physics, config.physics_threads,
+                           config.gym_version, config.sparse_thresholds)
   critic = make_critic_kind(behaviour_algos, task.obs_size, task.action_size, config.hidden_sizes,
                             config.num_quantiles)
   nets = critic.nets

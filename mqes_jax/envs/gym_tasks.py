@@ -64,8 +64,6 @@ class GymTaskSpec:
   reset_offsets: Callable
   """``reset_offsets(key, m: ModelInfo) -> (qpos - qpos0, qvel)`` of a fresh initial state"""
   description: str
-  v2_xml: str | None = None
-  """The XML of the model the paper's v2 task used, where v5's differs (``gym_model = "v4"``)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,6 +74,7 @@ class ModelInfo:
   nv: int
   dt: float
   timestep: float
+  nbody: int
   body_mass: np.ndarray
   body_ids: dict
 
@@ -83,7 +82,7 @@ class ModelInfo:
 def _model_info(model, frame_skip: int) -> ModelInfo:
   ids = {mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, i): i for i in range(model.nbody)}
   return ModelInfo(nq=model.nq, nv=model.nv, dt=float(model.opt.timestep) * frame_skip,
-                   timestep=float(model.opt.timestep),
+                   timestep=float(model.opt.timestep), nbody=model.nbody,
                    body_mass=np.asarray(model.body_mass, np.float32), body_ids=ids)
 
 
@@ -130,10 +129,12 @@ def _walker_healthy(r, m):
   return (0.8 < z) & (z < 2.0) & (-1.0 < angle) & (angle < 1.0)
 
 
-def _walker_reward(healthy):
+def _walker_reward(healthy, alive=None):
+  """v5's reward; with ``alive`` (v2), that bonus on every step, the terminal one included."""
   def reward(before, after, ctrl, m):
     x_velocity = _x_velocity(before, after, m)
-    value = x_velocity + healthy(after, m).astype(jnp.float32) - _ctrl_cost(1e-3, ctrl)
+    bonus = healthy(after, m).astype(jnp.float32) if alive is None else alive
+    value = x_velocity + bonus - _ctrl_cost(1e-3, ctrl)
     return value, {"x_velocity": x_velocity, "x_position": after["qpos"][0]}
   return reward
 
@@ -146,12 +147,18 @@ def _cheetah_reward(before, after, ctrl, m):
 
 
 # -- Ant-v5 ----------------------------------------------------------------------------------------
-def _ant_contact_forces(r):
-  return jnp.clip(r["cfrc_ext"], -1.0, 1.0)
+def _contact_forces(r, m):
+  """``cfrc_ext``; zero where the task does not read it (v2: mujoco-py 2.x left it zero, since gym's
+  v2 environments never called ``mj_rnePostConstraint``)."""
+  return r["cfrc_ext"] if "cfrc_ext" in r.hi else jnp.zeros((m.nbody, 6), jnp.float32)
+
+
+def _ant_contact_forces(r, m):
+  return jnp.clip(_contact_forces(r, m), -1.0, 1.0)
 
 
 def _ant_observe(r, m):
-  return jnp.concatenate([r["qpos"][2:], r["qvel"], _ant_contact_forces(r)[1:].reshape(-1)])
+  return jnp.concatenate([r["qpos"][2:], r["qvel"], _ant_contact_forces(r, m)[1:].reshape(-1)])
 
 
 def _ant_healthy(r, m):
@@ -160,11 +167,11 @@ def _ant_healthy(r, m):
   return finite & (0.2 <= z) & (z <= 1.0)
 
 
-def _ant_reward(before, after, ctrl, m):
+def _ant_reward(before, after, ctrl, m, alive=None):
   x_velocity = displacement(before, after, "xpos")[1, 0] / m.dt  # main_body = 1, the torso
-  contact_cost = 5e-4 * jnp.sum(jnp.square(_ant_contact_forces(after)))
-  value = (x_velocity + _ant_healthy(after, m).astype(jnp.float32) - _ctrl_cost(0.5, ctrl)
-           - contact_cost)
+  contact_cost = 5e-4 * jnp.sum(jnp.square(_ant_contact_forces(after, m)))
+  bonus = _ant_healthy(after, m).astype(jnp.float32) if alive is None else alive
+  value = x_velocity + bonus - _ctrl_cost(0.5, ctrl) - contact_cost
   return value, {"x_velocity": x_velocity, "x_position": after["qpos"][0]}
 
 
@@ -172,7 +179,7 @@ def _ant_reward(before, after, ctrl, m):
 def _humanoid_observe(r, m):
   return jnp.concatenate([r["qpos"][2:], r["qvel"], r["cinert"][1:].reshape(-1),
                           r["cvel"][1:].reshape(-1), r["qfrc_actuator"][6:],
-                          r["cfrc_ext"][1:].reshape(-1)])
+                          _contact_forces(r, m)[1:].reshape(-1)])
 
 
 def _humanoid_healthy(r, m):
@@ -184,18 +191,19 @@ def _quadratic_cost(weight, x, upper=10.0):
   return jnp.minimum(weight * jnp.sum(jnp.square(x)), upper)
 
 
-def _humanoid_reward(before, after, ctrl, m):
+def _humanoid_reward(before, after, ctrl, m, alive=None):
   # mass_center's x: a mass-weighted mean of the bodies' centres, differenced body by body.
   mass = jnp.asarray(m.body_mass)
   x_velocity = jnp.sum(mass * displacement(before, after, "xipos")[:, 0]) / jnp.sum(mass) / m.dt
-  value = (1.25 * x_velocity + 5.0 * _humanoid_healthy(after, m).astype(jnp.float32)
-           - _ctrl_cost(0.1, ctrl) - _quadratic_cost(5e-7, after["cfrc_ext"]))
+  healthy = _humanoid_healthy(after, m).astype(jnp.float32) if alive is None else alive
+  value = (1.25 * x_velocity + 5.0 * healthy - _ctrl_cost(0.1, ctrl)
+           - _quadratic_cost(5e-7, _contact_forces(after, m)))
   return value, {"x_velocity": x_velocity, "x_position": after["qpos"][0]}
 
 
 def _standup_reward(before, after, ctrl, m):
   uph = after["qpos"][2] / m.timestep  # Gymnasium divides the height by the timestep, not dt
-  value = uph - _ctrl_cost(0.1, ctrl) - _quadratic_cost(0.5e-6, after["cfrc_ext"]) + 1.0
+  value = uph - _ctrl_cost(0.1, ctrl) - _quadratic_cost(0.5e-6, _contact_forces(after, m)) + 1.0
   z_velocity = displacement(before, after, "qpos")[2] / m.dt
   return value, {"z_velocity": z_velocity, "x_position": after["qpos"][0]}
 
@@ -220,6 +228,13 @@ def _pusher_reward(before, after, ctrl, m):
   reward_dist = -jnp.linalg.norm(_body_gap(after, m, "object", "goal"))
   reward_ctrl = -jnp.sum(jnp.square(ctrl)) * 0.1
   return reward_dist + reward_ctrl + reward_near, {"reward_dist": reward_dist}
+
+
+def _pusher_v2_reward(before, after, ctrl, m):
+  """v2 measured the distances before the physics step (``do_simulation`` came after them)."""
+  value, _ = _pusher_reward(before, before, ctrl, m)
+  _, metrics = _pusher_reward(before, after, ctrl, m)
+  return value, metrics
 
 
 def _pusher_offsets(key, m):
@@ -257,8 +272,7 @@ SPECS: dict[str, GymTaskSpec] = {s.name: s for s in [
                 _planar_observe, _walker_reward(_walker_healthy), _not(_walker_healthy),
                 _uniform_offsets(5e-3),
                 "Walker2d-v5 (Gymnasium): 6-dim action, 17-dim observation; terminates when "
-                "unhealthy.",
-                v2_xml="walker2d.xml"),
+                "unhealthy."),
     GymTaskSpec("gym_halfcheetah", "HalfCheetah-v5", "half_cheetah.xml", 5, ("qpos", "qvel"),
                 lambda r, m: _planar_observe(r, m, clip=None), _cheetah_reward, _never,
                 _uniform_normal_offsets(0.1),
@@ -280,16 +294,45 @@ SPECS: dict[str, GymTaskSpec] = {s.name: s for s in [
                 "height."),
     GymTaskSpec("gym_pusher", "Pusher-v5", "pusher_v5.xml", 5, ("qpos", "qvel", "xpos"),
                 _pusher_observe, _pusher_reward, _never, _pusher_offsets,
-                "Pusher-v5 (Gymnasium): 7-dim arm pushing an object to a goal, 23-dim observation.",
-                v2_xml="pusher.xml"),
+                "Pusher-v5 (Gymnasium): 7-dim arm pushing an object to a goal, 23-dim observation."),
 ]}
 
 PGS_TASKS = frozenset({"gym_humanoid", "gym_humanoidstandup"})
 """Tasks whose XML chooses MuJoCo's PGS solver, which MJX does not implement."""
 
-GYM_MODELS = ("v5", "v4")
-"""``gym_model``: v5's XML, or the XML that the v2 to v4 tasks used where v5 changed it (Walker2d's
-left-foot friction, Pusher's object density)."""
+def _without(names, drop):
+  return tuple(n for n in names if n != drop)
+
+
+def _v2_spec(spec: GymTaskSpec) -> GymTaskSpec:
+  """gym's v2 version of a v5 task, as far as Gymnasium's files allow (``docs/gym_tasks.md``): the
+  alive bonus on every step, the terminal one included; contact forces read as zero (mujoco-py
+  2.x computed ``cfrc_ext`` only in ``mj_rnePostConstraint``, which v2 never called), so they are
+  not read at all; Pusher's distances before the step; v2's models where v5 changed them. The
+  observation keeps v5's size: the entries v5 dropped were zero in v2 too."""
+  name, readouts = spec.name, _without(spec.readouts, "cfrc_ext")
+  changes = {
+      "gym_hopper": dict(reward=_walker_reward(_hopper_healthy, alive=1.0)),
+      "gym_walker2d": dict(reward=_walker_reward(_walker_healthy, alive=1.0), xml="walker2d.xml"),
+      "gym_halfcheetah": {},
+      "gym_ant": dict(reward=lambda b, a, c, m: _ant_reward(b, a, c, m, alive=1.0)),
+      "gym_humanoid": dict(reward=lambda b, a, c, m: _humanoid_reward(b, a, c, m, alive=1.0)),
+      "gym_humanoidstandup": {},
+      "gym_pusher": dict(reward=_pusher_v2_reward, xml="pusher.xml"),
+  }[name]
+  return dataclasses.replace(spec, readouts=readouts, gym_id=spec.gym_id.replace("-v5", "-v2"),
+                             description=spec.description.replace("-v5", "-v2") + " (gym v2)",
+                             **changes)
+
+
+GYM_VERSIONS = ("v5", "v2")
+
+
+def gym_spec(name: str, gym_version: str = "v5") -> GymTaskSpec:
+  """The task ``name`` as Gymnasium's v5 defines it, or as gym's v2 did."""
+  if gym_version not in GYM_VERSIONS:
+    raise ValueError(f"unknown gym_version {gym_version!r}; valid: {', '.join(GYM_VERSIONS)}")
+  return SPECS[name] if gym_version == "v5" else _v2_spec(SPECS[name])
 
 
 @struct.dataclass
@@ -316,12 +359,9 @@ class GymEnv:
   """A Gymnasium task stepped by a physics backend, with Brax's ``reset(key)`` /
   ``step(state, a)``."""
 
-  def __init__(self, spec: GymTaskSpec, options: PhysicsOptions, gym_model: str = "v5"):
-    if gym_model not in GYM_MODELS:
-      raise ValueError(f"unknown gym_model {gym_model!r}; valid: {', '.join(GYM_MODELS)}")
+  def __init__(self, spec: GymTaskSpec, options: PhysicsOptions):
     self.spec = spec
-    xml = spec.v2_xml if (gym_model == "v4" and spec.v2_xml) else spec.xml
-    self.model = mujoco.MjModel.from_xml_path(gymnasium_xml(xml))
+    self.model = mujoco.MjModel.from_xml_path(gymnasium_xml(spec.xml))
     if options.backend == "mjx":
       from mqes_jax.envs.physics.mjx_backend import check_mjx_model
 
@@ -385,5 +425,5 @@ class GymEnv:
                     info=state.info)
 
 
-def make_gym_env(name: str, options: PhysicsOptions, gym_model: str = "v5") -> GymEnv:
-  return GymEnv(SPECS[name], options, gym_model)
+def make_gym_env(name: str, options: PhysicsOptions, gym_version: str = "v5") -> GymEnv:
+  return GymEnv(gym_spec(name, gym_version), options)

@@ -29,10 +29,13 @@ Forward velocity is the "move distance per step" divided by dt, the quantity the
 rewards are built from; for HumanoidStandup, whose dense reward is about height, it is the rise
 per step divided by dt.
 
-Thresholds are the paper's rule (99.9% quantile of the per-step quantity under untrained
-behaviour) re-run on these Brax MJX tasks by ``mqes-jax calibrate-sparse`` and recorded, with the
-command that made them, in ``sparse_thresholds.json`` beside the paper's values (Brax's MJX
-models differ from gym's v2 ones, so the paper's numbers are not reused).
+Thresholds (``sparse_thresholds``): ``"paper"``, the paper's Table 2 values, on the same per-step
+quantity; or ``"calibrated"``, the paper's rule (99.9% quantile of the per-step quantity under
+untrained behaviour) re-run by ``mqes-jax calibrate-sparse`` and recorded, with the command that
+made them, in ``sparse_thresholds.json``. Gymnasium's sparse tasks (the paper's own tasks) default
+to the paper's; Brax's (other models) to the calibrated ones. The rule cannot re-derive the
+paper's numbers on its tasks (``docs/gym_tasks.md``), so reproducing its sparse tasks means using
+them.
 """
 
 from __future__ import annotations
@@ -131,7 +134,20 @@ def load_thresholds(path: str = THRESHOLDS_FILE) -> dict:
     return json.load(f).get("tasks", {})
 
 
-def threshold(base: str) -> float:
+def default_thresholds(base: str) -> str:
+  """The thresholds a sparse task uses unless told: the paper's for Gymnasium's tasks (the paper's
+  own tasks), our calibration for Brax's (other models than the paper's)."""
+  return "paper" if base.startswith("gym_") else "calibrated"
+
+
+def threshold(base: str, kind: str | None = None) -> float:
+  """The threshold of ``base``'s sparse task: ``"paper"`` (Table 2, on the same per-step quantity)
+  or ``"calibrated"`` (``sparse_thresholds.json``); None: ``default_thresholds(base)``."""
+  kind = default_thresholds(base) if kind is None else kind
+  if kind == "paper":
+    return PAPER_THRESHOLDS[base]
+  if kind != "calibrated":
+    raise ValueError(f"unknown sparse_thresholds {kind!r}; valid: paper, calibrated")
   entry = load_thresholds().get(base)
   if entry is None:
     raise ValueError(f"no calibrated threshold for {sparse_name(base)} in {THRESHOLDS_FILE}; "
@@ -186,9 +202,10 @@ def _sparse_class():
   return _CLASS
 
 
-def make_sparse(base_env, base: str, threshold_value: float | None = None):
-  """``base_env`` (the task ``base``'s environment) with the shipped threshold (or the one given)."""
-  thr = threshold(base) if threshold_value is None else threshold_value
+def make_sparse(base_env, base: str, threshold_value: float | None = None, kind: str | None = None):
+  """``base_env`` (the task ``base``'s environment) with the threshold given, else ``kind``'s
+  (``threshold``)."""
+  thr = threshold(base, kind) if threshold_value is None else threshold_value
   return SparseReward(base_env, base, thr)
 
 
@@ -220,12 +237,16 @@ def register_all(register_task, task_spec) -> None:
   entries = load_thresholds()
   for base in SPARSE_BASES:
     thr = entries.get(base, {}).get("threshold")
-    shown = f"{thr:.3g} (calibrated" if thr is not None else "? (not calibrated yet"
+    calibrated = f"calibrated {thr:.3g}" if thr is not None else "not calibrated yet"
+    paper = f"paper {PAPER_THRESHOLDS[base]}"
+    shown = (f"{paper} (default; {calibrated})" if default_thresholds(base) == "paper"
+             else f"{calibrated} (default; {paper})")
     spec = task_spec(base)
     register_task(
         sparse_name(base),
-        lambda options, gym_model, b=base, build=spec.build: make_sparse(build(options, gym_model), b),
-        f"Sparse {base}: reward 1 on a step with {_SHORT[base.removeprefix('gym_')]} >= {shown}; paper "
-        f"{PAPER_THRESHOLDS[base]}), else 0.",
+        lambda options, definition, b=base, build=spec.build: make_sparse(
+            build(options, definition), b, kind=definition.sparse_thresholds),
+        f"Sparse {base}: reward 1 on a step with {_SHORT[base.removeprefix('gym_')]} >= the "
+        f"threshold, {shown}, else 0.",
         source=spec.source, backends=spec.backends,
     )

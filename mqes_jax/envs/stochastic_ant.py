@@ -118,7 +118,7 @@ def register_all(register_task, task_spec) -> None:
     spec = task_spec(base)
     register_task(
         name,
-        lambda options, gym_model, build=spec.build: make_stochastic_ant(build(options, gym_model)),
+        lambda options, definition, build=spec.build: make_stochastic_ant(build(options, definition)),
         f"Stochastic {base}: heteroscedastic Gaussian observation noise, std = {d['base_std']} + "
         f"{d['scale']} * sigmoid({d['slope']} * (torso_x - {d['x0']})); physics and reward unchanged.",
         source=spec.source, backends=spec.backends,

@@ -21,12 +21,28 @@ from mqes_jax.envs.time_limit import make_episode_fns
 
 DEFAULT_EPISODE_LENGTH = 100  # the paper's maximum episode length (Table 1)
 
+GYM_VERSIONS = ("v5", "v2")
+"""Definitions of the gym_* tasks: Gymnasium's current v5, or gym's v2 that the paper ran
+(``envs/gym_tasks.py``)."""
+SPARSE_THRESHOLDS = ("paper", "calibrated")
+"""Thresholds of the sparse tasks: the paper's Table 2 values, or our calibration of its rule
+(``envs/sparse.py``)."""
+
+
+class TaskDefinition(NamedTuple):
+  """Which definition of a task to build: the gym_* tasks' version and the sparse tasks'
+  thresholds (None: the task's own, ``sparse.default_thresholds``)."""
+
+  gym_version: str = "v5"
+  sparse_thresholds: str | None = None
+
 
 @dataclasses.dataclass(frozen=True)
 class TaskSpec:
   name: str
   build: Callable[[PhysicsOptions, str], object]
-  """``build(physics_options, gym_model)`` returns the environment (already wrapped for variants)."""
+  """``build(physics_options, definition: TaskDefinition)`` returns the environment (already wrapped
+  for variants)."""
   description: str
   source: str = "Brax"
   """Where the task's definition comes from: Brax, Gymnasium, or JAX (a test task)."""
@@ -44,7 +60,7 @@ _TASKS: dict[str, TaskSpec] = {}
 
 def register_task(name: str, build: Callable, description: str, source: str = "Brax",
                   backends: tuple[str, ...] = ("mjx",)) -> None:
-  """Registers ``build(physics_options, gym_model) -> env`` under ``name``."""
+  """Registers ``build(physics_options, definition) -> env`` under ``name``."""
   _TASKS[name] = TaskSpec(name=name, build=build, description=description, source=source, backends=backends)
 
 
@@ -188,7 +204,8 @@ class Task(NamedTuple):
 
 def make_task(name: str, episode_length: int = DEFAULT_EPISODE_LENGTH, physics_iterations: int | None = None,
               physics_ls_iterations: int | None = None, physics: str | None = None,
-              physics_threads: int | None = None, gym_model: str = "v5") -> Task:
+              physics_threads: int | None = None, gym_version: str = "v5",
+              sparse_thresholds: str | None = None) -> Task:
   """The task by name on ``physics`` (None: its default backend); ``physics_*`` override its
   model's solver settings (None: the task's own)."""
   backend = task_backend(name, physics)
@@ -200,7 +217,7 @@ def make_task(name: str, episode_length: int = DEFAULT_EPISODE_LENGTH, physics_i
                            ls_iterations=physics_ls_iterations, threads=physics_threads)
   spec = _TASKS[name]
   with quiet_brax_import():
-    env = spec.build(options, gym_model)
+    env = spec.build(options, TaskDefinition(gym_version, sparse_thresholds))
     if spec.source == "Brax":  # Gymnasium tasks take the solver settings through their backend
       env = set_solver(env, physics_iterations, physics_ls_iterations)
   reset, step, step_to, advance = make_episode_fns(env, episode_length)
@@ -235,7 +252,7 @@ _STANDARD = {
     "reacher": "Reacher (MJX): 2-dim arm reaching a target; small task.",
 }
 for _name, _desc in _STANDARD.items():
-  register_task(_name, lambda options, gym_model, _n=_name: brax_env(_n), _desc)
+  register_task(_name, lambda options, definition, _n=_name: brax_env(_n), _desc)
 
 
 def _point_mass():
@@ -244,7 +261,7 @@ def _point_mass():
   return PointMass()
 
 
-register_task("point_mass", lambda options, gym_model: _point_mass(),
+register_task("point_mass", lambda options, definition: _point_mass(),
               "Pure-JAX 2-D reaching (no physics engine); compiles in seconds, for tests.", source="JAX", backends=())
 
 
@@ -254,7 +271,7 @@ def _sparse_point_mass():
   return sparse.SparseReward(_point_mass(), "point_mass", -sparse.POINT_MASS_RADIUS)
 
 
-register_task("sparse_point_mass", lambda options, gym_model: _sparse_point_mass(),
+register_task("sparse_point_mass", lambda options, definition: _sparse_point_mass(),
               "point_mass with reward 1 on a step within 0.2 of the goal, else 0 (for tests).", source="JAX",
               backends=())
 
@@ -265,7 +282,8 @@ def _register_gym_tasks() -> None:
 
   for spec in gym_tasks.SPECS.values():
     backends = ("mujoco",) if spec.name in gym_tasks.PGS_TASKS else ("mujoco", "mjx")
-    register_task(spec.name, lambda options, gym_model, _n=spec.name: gym_tasks.make_gym_env(_n, options, gym_model),
+    register_task(spec.name, lambda options, definition, _n=spec.name: gym_tasks.make_gym_env(
+        _n, options, definition.gym_version),
                   spec.description, source="Gymnasium", backends=backends)
 
 

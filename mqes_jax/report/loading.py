@@ -26,7 +26,7 @@ pooled)."""
 PROTOCOL_FIELDS = {"num_envs": 1}
 """Settings that change the paper's protocol (with its value): named in the task like the
 physics."""
-TASK_FIELDS = PHYSICS_FIELDS + tuple(PROTOCOL_FIELDS)
+TASK_FIELDS = PHYSICS_FIELDS + tuple(PROTOCOL_FIELDS) + ("gym_version", "sparse_thresholds")
 
 ALGO_ORDER = ("sac", "dsac", "oac", "doac", "mqes_g", "mqes_q")
 
@@ -323,8 +323,11 @@ def _task_of(flat: dict) -> str:
   changed = []
   if flat["task"].startswith("gym_"):  # Gymnasium's tasks run on two backends, never pooled
     changed.append(f"physics={_value_text(flat.get('physics') or 'mujoco')}")
-    if flat.get("gym_model") not in (None, "", "None", "v5"):
-      changed.append(f"gym_model={_value_text(flat['gym_model'])}")
+    changed.append(f"gym_version={_value_text(flat.get('gym_version') or 'v5')}")
+    if flat["task"].startswith("gym_sparse_"):
+      # runs made before the setting existed used the calibrated thresholds
+      kind = flat.get("sparse_thresholds", "calibrated")
+      changed.append(f"sparse_thresholds={_value_text(kind if kind not in (None, '', 'None') else 'paper')}")
   changed += [f"{k}={_value_text(flat[k])}" for k in PHYSICS_FIELDS
               if flat.get(k) not in (None, "", "None")]
   changed += [f"{k}={_value_text(flat[k])}" for k, paper in PROTOCOL_FIELDS.items()
