@@ -21,6 +21,7 @@ from typing import Annotated, Any
 from flax import struct
 
 from mqes_jax.envs.physics import PHYSICS_BACKENDS
+
 # defined by the envs layer, below this one
 from mqes_jax.envs.tasks import DEFAULT_EPISODE_LENGTH, GYM_VERSIONS, SPARSE_THRESHOLDS
 from mqes_jax.errors import UserError

@@ -124,7 +124,7 @@ def _rollouts(name, steps=120, seed=0):
     records = []
     for t in range(steps):
       action = jnp.asarray(rng.uniform(-1, 1, task.action_size), jnp.float32)
-      state, transition, info = step(state, action, jax.random.key(t))
+      state, transition, _ = step(state, action, jax.random.key(t))
       records.append((np.asarray(transition.next_obs), float(transition.reward),
                       bool(transition.terminated)))
     out[version] = records

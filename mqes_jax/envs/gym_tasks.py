@@ -312,13 +312,13 @@ def _v2_spec(spec: GymTaskSpec) -> GymTaskSpec:
   observation keeps v5's size: the entries v5 dropped were zero in v2 too."""
   name, readouts = spec.name, _without(spec.readouts, "cfrc_ext")
   changes = {
-      "gym_hopper": dict(reward=_walker_reward(_hopper_healthy, alive=1.0)),
-      "gym_walker2d": dict(reward=_walker_reward(_walker_healthy, alive=1.0), xml="walker2d.xml"),
+      "gym_hopper": {"reward": _walker_reward(_hopper_healthy, alive=1.0)},
+      "gym_walker2d": {"reward": _walker_reward(_walker_healthy, alive=1.0), "xml": "walker2d.xml"},
       "gym_halfcheetah": {},
-      "gym_ant": dict(reward=lambda b, a, c, m: _ant_reward(b, a, c, m, alive=1.0)),
-      "gym_humanoid": dict(reward=lambda b, a, c, m: _humanoid_reward(b, a, c, m, alive=1.0)),
+      "gym_ant": {"reward": lambda b, a, c, m: _ant_reward(b, a, c, m, alive=1.0)},
+      "gym_humanoid": {"reward": lambda b, a, c, m: _humanoid_reward(b, a, c, m, alive=1.0)},
       "gym_humanoidstandup": {},
-      "gym_pusher": dict(reward=_pusher_v2_reward, xml="pusher.xml"),
+      "gym_pusher": {"reward": _pusher_v2_reward, "xml": "pusher.xml"},
   }[name]
   return dataclasses.replace(spec, readouts=readouts, gym_id=spec.gym_id.replace("-v5", "-v2"),
                              description=spec.description.replace("-v5", "-v2") + " (gym v2)",
