@@ -27,6 +27,7 @@ from __future__ import annotations
 import concurrent.futures
 import os
 import threading
+import time
 
 import jax
 import jax.numpy as jnp
@@ -62,6 +63,9 @@ class _HostBatches:
     self._datas: list = []
     self._pool = None
     self._lock = threading.Lock()  # a Batch must not be called from two threads at once
+    self.host_seconds = {"step": 0.0, "post_constraint": 0.0}
+    """Wall seconds spent in the host calls so far (benchmarks read them; never reset here)."""
+    self.simulations_stepped = 0
 
   def _batch(self, n: int, persistent: bool):
     key = (n, persistent)
@@ -105,6 +109,7 @@ class _HostBatches:
             lo.reshape(lead + lo.shape[1:]))
 
   def step(self, words, ctrl):
+    t0 = time.perf_counter()
     lead = words.shape[:-1]
     rows = np.ascontiguousarray(words.reshape(-1, words.shape[-1])).view(np.float64)
     ctrl = np.asarray(ctrl, np.float64).reshape(-1, self.model.nu)
@@ -120,10 +125,14 @@ class _HostBatches:
       except mujoco.batch.SimulationError as e:
         unstable[np.asarray(e.ids, int)] = True
       unstable |= np.any(batch.warning[:, _INSTABILITY_WARNINGS, 1] > warnings_before, axis=1)
+      t_post = time.perf_counter()
       post = self._post_constraint(batch, n) if self.post_constraint else None
+      self.host_seconds["post_constraint"] += time.perf_counter() - t_post
       rows = np.array(batch.state)
       hi, lo = self._read(batch, n, post)
     words = rows.view(np.uint32)
+    self.simulations_stepped += n
+    self.host_seconds["step"] += time.perf_counter() - t0
     return (words.reshape(lead + words.shape[1:]), hi.reshape(lead + hi.shape[1:]),
             lo.reshape(lead + lo.shape[1:]), unstable.reshape(lead).astype(np.float32))
 

@@ -1,0 +1,232 @@
+"""Table 3's programs on this machine: each compiled as its sweep run compiles it, a few of its
+chunks timed, and the minutes the whole program would take.
+
+  python -m benchmarks.table3_projection [--sweep experiments/table3_gym.toml] [--tasks T,T ...]
+      [--algo-groups "sac,dsac,mqes_g,mqes_q"] [--seeds 10] [--out DIR] [--gradient-steps]
+
+One row per program (a task, or a task and its sparse variant, with a group of algorithms): its
+members, steps, compile seconds, ms per loop iteration in warm-up and in training, seconds per
+evaluation, and the projected minutes.
+Timed, in chunks of ``--epochs-per-chunk`` epochs (one compile serves them all; the cost of a
+loop iteration does not depend on the chunk's length): warm-up chunks and a training chunk with
+no evaluation in them, and the run's last chunk, whose epochs are all evaluated under Table 3's
+schedule (``eval_final_epochs``). They give the cost of a warm-up epoch, of a training epoch and
+of one evaluation; the projection prices the run's epochs and evaluations by them, plus the
+compile. For the ``mujoco`` backend, the host's share (``Batch.step`` with the post-constraint
+pass, timed inside the host call) is recorded per chunk; ``--gradient-steps`` also times the
+members' gradient steps alone (vmapped, 100 in a scan): the rest of a training iteration is the
+policies, the buffer, the callback's round trip and the metrics.
+
+Rows are merged into ``DIR/projection.json`` (by program), so the programs can be measured over
+several device calls; ``total_device_minutes`` sums the rows there.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import math
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from mqes_jax import replay_buffer
+from mqes_jax.atomic_files import atomic_write_text
+from mqes_jax.members import behaviour_algos, grid_members, member_inputs, member_tasks
+from mqes_jax.runner import host_physics_devices, make_chunk_fn, seed_mesh, seed_sharding, to_host
+from mqes_jax.sweep import load_sweep, parse_settings
+from mqes_jax.train import evaluation_due, make_trainer
+
+DEFAULT_SWEEP = "experiments/table3_gym.toml"
+
+
+def card_name() -> str:
+  """``h100``, ``h200``, ... from the first device's kind (``cpu`` on a CPU)."""
+  kind = jax.devices()[0].device_kind.lower()
+  for word in kind.replace("-", " ").split():
+    if word[:1] in "abhlv" and word[1:].isdigit():
+      return word
+  return "cpu" if jax.default_backend() == "cpu" else kind.replace(" ", "_")
+
+
+def _host(trainer):
+  physics = getattr(trainer.task.env.unwrapped, "physics", None)
+  return getattr(physics, "host", None)
+
+
+def _evaluations(config, first_epoch: int) -> int:
+  return sum(bool(evaluation_due(config, e)) for e in range(first_epoch, first_epoch + config.chunk_epochs))
+
+
+def _gradient_step_ms(trainer, states, iterations: int = 100) -> float:
+  """ms per loop iteration of the members' gradient steps alone (num_envs each), vmapped."""
+  config = trainer.config
+
+  def one(state, key):
+    buffer = state.buffer
+    carry = state.replace(buffer=None)
+
+    def body(s, k):
+      k_sample, k_update = jax.random.split(k)
+      batch = replay_buffer.sample(buffer, k_sample, config.batch_size)
+      s, _ = trainer.update(s.replace(buffer=buffer), batch, k_update)
+      return s.replace(buffer=None), None
+
+    carry, _ = jax.lax.scan(body, carry, jax.random.split(key, iterations * config.num_envs))
+    return carry.actor_params
+
+  run = jax.jit(lambda s, k: jax.vmap(one)(s, jax.random.split(k, jax.tree.leaves(s.key)[0].shape[0])))
+  compiled = run.lower(states, jax.random.key(0)).compile()
+  jax.block_until_ready(compiled(states, jax.random.key(1)))
+  t = time.perf_counter()
+  jax.block_until_ready(compiled(states, jax.random.key(2)))
+  return 1e3 * (time.perf_counter() - t) / iterations
+
+
+def measure_program(cell, epochs_per_chunk: int, gradient_steps: bool = False, log=print) -> dict:
+  """Compiles ``cell``'s program as the sweep does (but for chunks of ``epochs_per_chunk``),
+  times its chunks and projects its minutes."""
+  grid = cell.grid
+  config = dataclasses.replace(cell.config, epochs_per_chunk=epochs_per_chunk)
+  members = grid_members(config, grid)
+  n = len(members)
+  t0 = time.perf_counter()
+  trainer = make_trainer(config, behaviour_algos=behaviour_algos(grid), member_tasks=member_tasks(grid))
+  mesh = seed_mesh(n, host_physics_devices(config, None, log), log)
+  init = jax.jit(jax.vmap(trainer.init), out_shardings=seed_sharding(mesh))
+  states = init(*member_inputs(config, members))
+  chunk = make_chunk_fn(trainer, config.chunk_epochs, mesh)
+  compiled = chunk.lower(states, jnp.int32(0)).compile()
+  compile_s = time.perf_counter() - t0
+  host = _host(trainer)
+  iterations = config.chunk_epochs * config.iterations_per_epoch
+  timed = []
+
+  def run_chunk(kind, first_epoch):
+    nonlocal states
+    before = dict(host.host_seconds) if host else {}
+    sims = host.simulations_stepped if host else 0
+    t = time.perf_counter()
+    states, metrics = compiled(states, jnp.int32(first_epoch))
+    to_host(metrics)
+    seconds = time.perf_counter() - t
+    row = {"kind": kind, "first_epoch": first_epoch, "seconds": round(seconds, 3),
+           "ms_per_iteration": round(1e3 * seconds / iterations, 3),
+           "evaluations": _evaluations(config, first_epoch)}
+    if host:
+      row["host_ms_per_iteration"] = {k: round(1e3 * (host.host_seconds[k] - before[k]) / iterations, 3)
+                                      for k in before}
+      row["simulations_per_iteration"] = round((host.simulations_stepped - sims) / iterations, 1)
+    log(f"  {kind} chunk at epoch {first_epoch}: {row['ms_per_iteration']} ms per iteration"
+        + (f" (host {row['host_ms_per_iteration']['step']} ms)" if host else ""))
+    timed.append(row)
+    return row
+
+  e = config.chunk_epochs
+  quiet = [f for f in range(0, config.num_epochs - e + 1, e) if _evaluations(config, f) == 0]
+  warm_starts = [f for f in quiet if f + e <= config.warmup_epochs][:2]
+  train_starts = [f for f in quiet if f >= config.warmup_epochs]
+  if not warm_starts or not train_starts:
+    raise ValueError(f"{cell.name}: no warm-up or training chunk of {e} epochs without an evaluation; "
+                     "choose a smaller --epochs-per-chunk")
+  warm = [run_chunk("warmup", f) for f in warm_starts]
+  train = run_chunk("training", train_starts[len(train_starts) // 2])
+  last = run_chunk("last", config.num_epochs - e)
+  # per-epoch costs: a warm-up epoch, a training epoch, and one evaluation (the last chunk's
+  # excess over a training chunk without one, per evaluation)
+  warm_epoch_s, train_epoch_s = warm[-1]["seconds"] / e, train["seconds"] / e
+  eval_s = (last["seconds"] - train["seconds"]) / max(last["evaluations"], 1)
+  due = [bool(evaluation_due(config, f)) for f in range(config.num_epochs)]
+  projected_s = (compile_s + config.warmup_epochs * warm_epoch_s
+                 + (config.num_epochs - config.warmup_epochs) * train_epoch_s + sum(due) * eval_s)
+  row = {
+      "program": cell.name,
+      "members": n,
+      "steps": config.steps,
+      "warmup_steps": config.warmup_epochs * config.steps_per_epoch,
+      "gym_version": config.gym_version,
+      "eval_every": config.eval_every,
+      "eval_final_epochs": config.eval_final_epochs,
+      "evaluations": sum(due),
+      "compile_s": round(compile_s, 1),
+      "warmup_ms_per_iteration": round(1e3 * warm_epoch_s / config.iterations_per_epoch, 3),
+      "training_ms_per_iteration": round(1e3 * train_epoch_s / config.iterations_per_epoch, 3),
+      "evaluation_s": round(eval_s, 4),
+      "projected_minutes": round(projected_s / 60, 2),
+      "timed_chunks": timed,
+  }
+  if gradient_steps:
+    row["gradient_steps_ms_per_iteration"] = round(_gradient_step_ms(trainer, states), 3)
+    log(f"  gradient steps alone: {row['gradient_steps_ms_per_iteration']} ms per iteration")
+  log(f"{cell.name} ({n} members): compile {compile_s:.0f}s, warm-up {row['warmup_ms_per_iteration']} "
+      f"ms, training {row['training_ms_per_iteration']} ms per iteration -> {row['projected_minutes']} min")
+  del states
+  return row
+
+
+def merge_rows(path: Path, rows: list[dict], meta: dict) -> dict:
+  """``path``'s projection with ``rows`` in place of those of the same programs."""
+  data = json.loads(path.read_text()) if path.exists() else {"programs": []}
+  keep = [r for r in data["programs"] if r["program"] not in {x["program"] for x in rows}]
+  data["programs"] = keep + rows
+  data.update(meta)
+  data["total_device_minutes"] = round(sum(r["projected_minutes"] for r in data["programs"]), 1)
+  data["longest_program_minutes"] = max(r["projected_minutes"] for r in data["programs"])
+  return data
+
+
+def main(argv=None) -> int:
+  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  parser.add_argument("--sweep", default=DEFAULT_SWEEP)
+  parser.add_argument("--tasks", nargs="*", default=None,
+                      help="task sets, each comma-separated (default: every task of the sweep)")
+  parser.add_argument("--algo-groups", default=None,
+                      help="space-separated groups of comma-separated algorithms, each one program "
+                           "(default: all of the sweep's algorithms in one)")
+  parser.add_argument("--seeds", type=int, default=None)
+  parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                      help="a setting over the sweep's, e.g. eval_every=1 (repeatable)")
+  parser.add_argument("--label", default="",
+                      help="appended to each program's name in projection.json (e.g. 'before')")
+  parser.add_argument("--out", default=None,
+                      help="folder of projection.json (default benchmarks/results/table3-projection-<card>-<date>)")
+  parser.add_argument("--epochs-per-chunk", type=int, default=5,
+                      help="epochs per timed chunk (default 5; the per-iteration cost does not depend on it)")
+  parser.add_argument("--gradient-steps", action="store_true", help="also time the gradient steps alone")
+  ns = parser.parse_args(argv)
+  today = datetime.date.today()
+  out = Path(ns.out or f"benchmarks/results/table3-projection-{card_name()}-{today:%Y%m%d}")
+  groups = [g.split(",") for g in ns.algo_groups.split()] if ns.algo_groups else [None]
+  task_sets = [t.split(",") for t in ns.tasks] if ns.tasks else [None]
+  rows = []
+  for tasks in task_sets:
+    for algos in groups:
+      sweep = load_sweep(ns.sweep, {"tasks": tasks, "algos": algos, "seeds": ns.seeds,
+                                    "share_programs": True, **parse_settings(ns.set)})
+      for cell in sweep.cells:
+        row = measure_program(cell, ns.epochs_per_chunk, ns.gradient_steps)
+        if ns.label:
+          row["program"] += f" [{ns.label}]"
+        row["settings"] = ns.set
+        rows.append(row)
+        out.mkdir(parents=True, exist_ok=True)
+        meta = {"card": card_name(), "device_kind": jax.devices()[0].device_kind,
+                "host_cores": os.cpu_count(), "date": today.isoformat(), "jax": jax.__version__,
+                "python": platform.python_version(), "sweep": ns.sweep,
+                "command": "python -m benchmarks.table3_projection " + " ".join(sys.argv[1:] if argv is None else argv)}
+        atomic_write_text(out / "projection.json",
+                          json.dumps(merge_rows(out / "projection.json", rows, meta), indent=2) + "\n")
+  data = json.loads((out / "projection.json").read_text())
+  print(json.dumps({k: v for k, v in data.items() if k != "programs"}))
+  return 0 if all(math.isfinite(r["projected_minutes"]) for r in rows) else 1
+
+
+if __name__ == "__main__":
+  sys.exit(main())
