@@ -199,10 +199,23 @@ def main(argv=None) -> int:
                       help="folder of projection.json (default benchmarks/results/table3-projection-<card>-<date>)")
   parser.add_argument("--epochs-per-chunk", type=int, default=5,
                       help="epochs per timed chunk (default 5; the per-iteration cost does not depend on it)")
+  parser.add_argument("--merge", nargs="*", default=None, metavar="JSON",
+                      help="only merge these projection.json files' rows into --out's, then exit")
   parser.add_argument("--gradient-steps", action="store_true", help="also time the gradient steps alone")
   ns = parser.parse_args(argv)
   today = datetime.date.today()
   out = Path(ns.out or f"benchmarks/results/table3-projection-{card_name()}-{today:%Y%m%d}")
+  if ns.merge is not None:
+    if not ns.out:
+      parser.error("--merge needs --out")
+    for path in ns.merge:
+      other = json.loads(Path(path).read_text())
+      meta = {k: v for k, v in other.items() if k not in ("programs", "total_device_minutes", "longest_program_minutes")}
+      out.mkdir(parents=True, exist_ok=True)
+      atomic_write_text(out / "projection.json",
+                        json.dumps(merge_rows(out / "projection.json", other["programs"], meta), indent=2) + "\n")
+    print(json.dumps({k: v for k, v in json.loads((out / "projection.json").read_text()).items() if k != "programs"}))
+    return 0
   groups = [g.split(",") for g in ns.algo_groups.split()] if ns.algo_groups else [None]
   task_sets = [t.split(",") for t in ns.tasks] if ns.tasks else [None]
   rows = []
