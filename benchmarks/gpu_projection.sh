@@ -7,17 +7,37 @@
 #   comma-separated list of algorithms, one program each; more arguments go to the benchmark,
 #   e.g. --set eval_every=1 --label before --gradient-steps)
 #   env: LIMIT_S (560: the benchmark is stopped after this many seconds; the programs measured by
-#   then are in projection.json, which is rewritten after each)
+#        then are in projection.json, which is rewritten after each), CONCURRENT (0; 1: each TASKS
+#        in a process of its own, all at once, under NVIDIA's multi-process service, each writing
+#        $OUT/proj/concurrent-N/projection.json: two programs sharing the card and the host)
 #
-# Merge the returned projection.json into the card's folder here with
+# Merge a returned projection.json into the card's folder here with
 # `python -m benchmarks.table3_projection --merge RETURNED.json --out benchmarks/results/...`.
 set -u
 source benchmarks/device_setup.sh || exit 1
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 mkdir -p "$OUT/proj"
 { nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader; echo "host cores: $(nproc)"; } \
-  | tee "$OUT/proj/card.txt"
+  | tee -a "$OUT/proj/card.txt"
 groups=()
 [ -n "${2:-}" ] && groups=(--algo-groups "$2")
-timeout --signal=TERM "${LIMIT_S:-560}" python3 -m benchmarks.table3_projection --tasks $1 "${groups[@]}" \
-  --out "$OUT/proj" "${@:3}" 2>&1 | grep -v -i "settotalmass\|^$" | tee "$OUT/proj/log.txt"
+project() {  # out_dir task_sets... (then the extra arguments, after --)
+  local out=$1; shift
+  timeout --signal=TERM "${LIMIT_S:-560}" python3 -m benchmarks.table3_projection --out "$out" "${groups[@]}" "$@"
+}
+if [ "${CONCURRENT:-0}" = 1 ]; then
+  if mps_start > "$OUT/proj/mps_start.txt" 2>&1; then echo "MPS on" | tee -a "$OUT/proj/card.txt"
+  else echo "MPS did not start ($OUT/proj/mps_start.txt): processes take turns on the card" | tee -a "$OUT/proj/card.txt"
+  fi
+  i=0; pids=()
+  for tasks in $1; do
+    i=$((i + 1))
+    project "$OUT/proj/concurrent-$i" --tasks "$tasks" "${@:3}" > "$OUT/proj/concurrent-$i.log" 2>&1 &
+    pids+=($!)
+  done
+  wait "${pids[@]}"
+  mps_stop > /dev/null 2>&1
+  grep -h -v -i "settotalmass\|^$" "$OUT"/proj/concurrent-*.log | tee -a "$OUT/proj/log.txt"
+else
+  project "$OUT/proj" --tasks $1 "${@:3}" 2>&1 | grep -v -i "settotalmass\|^$" | tee -a "$OUT/proj/log.txt"
+fi

@@ -130,22 +130,28 @@ def measure_program(cell, epochs_per_chunk: int, gradient_steps: bool = False, l
     return row
 
   e = config.chunk_epochs
-  quiet = [f for f in range(0, config.num_epochs - e + 1, e) if _evaluations(config, f) == 0]
-  warm_starts = [f for f in quiet if f + e <= config.warmup_epochs][:2]
-  train_starts = [f for f in quiet if f >= config.warmup_epochs]
+  starts = range(0, config.num_epochs - e + 1, e)
+  fewest = lambda firsts: sorted(firsts, key=lambda f: _evaluations(config, f))
+  warm_starts = sorted(fewest([f for f in starts if f + e <= config.warmup_epochs])[:2])
+  train_starts = [f for f in starts if config.warmup_epochs <= f < config.num_epochs - e]
   if not warm_starts or not train_starts:
-    raise ValueError(f"{cell.name}: no warm-up or training chunk of {e} epochs without an evaluation; "
+    raise ValueError(f"{cell.name}: needs a warm-up chunk and a training chunk before the last; "
                      "choose a smaller --epochs-per-chunk")
-  warm = [run_chunk("warmup", f) for f in warm_starts]
-  train = run_chunk("training", train_starts[len(train_starts) // 2])
+  warm = [run_chunk("warmup", f) for f in warm_starts][-1]  # the first carries one-time costs
+  quiet = fewest(train_starts)
+  train = run_chunk("training", [f for f in quiet if _evaluations(config, f) == _evaluations(
+      config, quiet[0])][len(quiet) // 4])
   last = run_chunk("last", config.num_epochs - e)
-  # per-epoch costs: a warm-up epoch, a training epoch, and one evaluation (the last chunk's
-  # excess over a training chunk without one, per evaluation)
-  warm_epoch_s, train_epoch_s = warm[-1]["seconds"] / e, train["seconds"] / e
-  eval_s = (last["seconds"] - train["seconds"]) / max(last["evaluations"], 1)
+  # One evaluation's cost: the last chunk's excess over the training chunk, per extra evaluation
+  # (0 when both have as many: every epoch is evaluated, and the epochs' costs include it).
+  extra = last["evaluations"] - train["evaluations"]
+  eval_s = (last["seconds"] - train["seconds"]) / extra if extra else 0.0
+  warm_epoch_s = (warm["seconds"] - warm["evaluations"] * eval_s) / e
+  train_epoch_s = (train["seconds"] - train["evaluations"] * eval_s) / e
   due = [bool(evaluation_due(config, f)) for f in range(config.num_epochs)]
   projected_s = (compile_s + config.warmup_epochs * warm_epoch_s
-                 + (config.num_epochs - config.warmup_epochs) * train_epoch_s + sum(due) * eval_s)
+                 + (config.num_epochs - config.warmup_epochs) * train_epoch_s
+                 + (sum(due) * eval_s if extra else 0.0))
   row = {
       "program": cell.name,
       "members": n,
@@ -158,7 +164,9 @@ def measure_program(cell, epochs_per_chunk: int, gradient_steps: bool = False, l
       "compile_s": round(compile_s, 1),
       "warmup_ms_per_iteration": round(1e3 * warm_epoch_s / config.iterations_per_epoch, 3),
       "training_ms_per_iteration": round(1e3 * train_epoch_s / config.iterations_per_epoch, 3),
-      "evaluation_s": round(eval_s, 4),
+      "evaluation_s": round(eval_s, 4) if extra else None,
+      "warmup_epoch_s": round(warm_epoch_s, 4),
+      "training_epoch_s": round(train_epoch_s, 4),
       "projected_minutes": round(projected_s / 60, 2),
       "timed_chunks": timed,
   }

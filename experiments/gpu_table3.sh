@@ -9,10 +9,11 @@
 #        one batched physics call per step serves all of them. A task and its sparse variant, e.g.
 #        "ant,sparse_ant", are one program of 40 members: they step the same model. Without MPS,
 #        programs at once take turns on the card)
-#   env: SEEDS (5), DEADLINE_S (540: every run is stopped this many seconds after the start, so its
+#   env: SEEDS (10), DEADLINE_S (540: every run is stopped this many seconds after the start, so its
 #        finished epochs come back within the device's 600 s per call), XLA_FLAGS (passed through),
-#        SETTINGS ("--set overlap_evaluation=true": evaluation stepped alongside training, the same
-#        numbers in about half the sequential steps; add e.g. "--set physics_iterations=1" here),
+#        SETTINGS ("": extra settings for every run, e.g. "--set overlap_evaluation=true", which
+#        steps evaluation alongside training (the same numbers in about half the sequential steps;
+#        worth it on MJX, not on the mujoco backend, where every simulation costs host time)),
 #        CHECKPOINT_S (120; each run also stops itself, checkpointed, 15 s before the deadline after
 #        its last chunk that fits), MPS (1: start NVIDIA's multi-process service first, so the
 #        processes' small kernels can run at once instead of taking turns (on an H200 for the
@@ -20,7 +21,8 @@
 #        programs, results/table3/README.md); if the service does not start or a jax process cannot
 #        use the card under it, the call runs without it),
 #        PACK_S (60: the archive below is rewritten this often, so a call cut at the device's limit
-#        still returns what had finished), SWEEP_FILE (experiments/table3.toml)
+#        still returns what had finished), SWEEP_FILE (experiments/table3_gym.toml; the Brax-task
+#        table: experiments/table3.toml with SETTINGS="--set overlap_evaluation=true")
 #
 # Results are those of `mqes-jax sweep`. An MJX step at a few environments is a long chain of small
 # kernels; without MPS several processes take turns on the card (nvidia-smi at 100%), so N
@@ -36,8 +38,8 @@ set -u
 start=$(date +%s)
 source benchmarks/device_setup.sh || exit 1
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
-tasksets=$1; groups=${2:-"sac,dsac,mqes_g,mqes_q"}; seeds=${SEEDS:-5}; deadline=${DEADLINE_S:-540}
-settings=${SETTINGS:-"--set overlap_evaluation=true"}; checkpoint_s=${CHECKPOINT_S:-120}
+tasksets=$1; groups=${2:-"sac,dsac,mqes_g,mqes_q"}; seeds=${SEEDS:-10}; deadline=${DEADLINE_S:-540}
+settings=${SETTINGS:-}; checkpoint_s=${CHECKPOINT_S:-120}
 work=$PWD/.table3_work; logs=$work/logs; mkdir -p "$work" "$logs"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$logs/card.txt"
 echo "XLA_FLAGS=${XLA_FLAGS:-}" >> "$logs/card.txt"
@@ -82,7 +84,7 @@ for tasks in $tasksets; do for a in $groups; do
     s=$(date +%s)
     # --stop-after: the sweep stops itself, checkpointed, after the last chunk that fits; timeout
     # is the fallback if a chunk overruns.
-    timeout --signal=TERM "$left" python3 -m mqes_jax.cli sweep "${SWEEP_FILE:-experiments/table3.toml}" --tasks "$tasks" \
+    timeout --signal=TERM "$left" python3 -m mqes_jax.cli sweep "${SWEEP_FILE:-experiments/table3_gym.toml}" --tasks "$tasks" \
       --algos "$a" --share-programs --seeds "$seeds" --out "$work" --no-progress $settings \
       --stop-after $(( left - 15 )) \
       --checkpoint-every "$checkpoint_s" >> "$logs/${tasks//,/_}-${a//,/_}.log" 2>&1
