@@ -106,8 +106,9 @@ DIVERGENCE_METRICS = ("critic_loss", "actor_loss", "q_mean")
 NONFINITE_COUNTS = ("nonfinite_updates", "nonfinite_transitions")
 """Per-epoch counts (metrics.csv columns): gradient steps with a non-finite DIVERGENCE_METRICS
 value, and environment transitions with a NaN or inf (left out of the replay buffer)."""
-EPOCH_COUNTS = (*NONFINITE_COUNTS, "physics_unstable")
-"""Step metrics summed over an epoch rather than averaged (``physics_unstable``: simulations the
+EPOCH_COUNTS = (*NONFINITE_COUNTS, "rewarded_steps", "physics_unstable")
+"""Step metrics summed over an epoch rather than averaged (``rewarded_steps``: training steps with a
+positive reward, for a sparse task the steps that earned it; ``physics_unstable``: simulations the
 physics backend flagged unstable, reported by the Gymnasium tasks only)."""
 
 
@@ -466,7 +467,8 @@ def env_step(loop: Loop, state: SeedState, learn, fresh, evaluation_in=None):
   step_metrics = dict(done=info.done, episode_return=info.episode_return, **update_metrics,
                       **diagnostics,
                       nonfinite_updates=jnp.sum(learn & ~finite_update, dtype=jnp.int32),
-                      nonfinite_transitions=jnp.sum(~finite, dtype=jnp.int32))
+                      nonfinite_transitions=jnp.sum(~finite, dtype=jnp.int32),
+                      rewarded_steps=jnp.sum(transition.reward > 0, dtype=jnp.int32))
   if "physics_unstable" in stepped.metrics:  # simulations MuJoCo flagged unstable (episode ended)
     step_metrics["physics_unstable"] = stepped.metrics["physics_unstable"]
   if evaluation_in is None:

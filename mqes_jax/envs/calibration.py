@@ -1,7 +1,8 @@
 """``mqes-jax calibrate-sparse``: a sparse task's threshold by the paper's rule (Sec. 5.3, App. E).
 
 The threshold is the 99.9% quantile of the task's per-step quantity (see ``mqes_jax.envs.sparse``)
-under untrained behaviour. Untrained behaviour here is exactly the training loop's warm-up: a
+under untrained behaviour. The record also gives the untrained reward rate, the fraction of those
+steps that a threshold rewards, at the computed, the paper's and the recorded threshold. Untrained behaviour here is exactly the training loop's warm-up: a
 freshly initialised actor of the package (``make_networks(obs, act, (256, 256), 1)``) acting with
 ``tanh(mu + sigma * xi)``, on the base (dense) task with the same time limit and auto-reset as
 training (an episode that terminates early is followed by a fresh one within its 100-step slot).
@@ -75,7 +76,7 @@ def _progress_as_reward(env, base: str):
 
 @functools.cache
 def make_sampler(task: str, episodes: int, policies: int = DEFAULT_POLICIES, episode_length: int = 100,
-                 quantile: float = QUANTILE, physics: str | None = None):
+                 quantile: float = QUANTILE, physics: str | None = None, gym_version: str = "v5"):
   """Returns jitted ``sample(key) -> (samples[episodes * episode_length], quantile_value)``."""
   from mqes_jax.envs.tasks import make_task
   from mqes_jax.envs.time_limit import make_episode_fns
@@ -85,7 +86,7 @@ def make_sampler(task: str, episodes: int, policies: int = DEFAULT_POLICIES, epi
   if episodes < 1 or policies < 1 or episodes % policies:
     raise ValueError(f"episodes ({episodes}) must be a positive multiple of policies ({policies})")
   per_policy = episodes // policies
-  dense = make_task(base, episode_length, physics=physics)
+  dense = make_task(base, episode_length, physics=physics, gym_version=gym_version)
   env = _progress_as_reward(dense.env, base)
   reset, step = make_episode_fns(env, episode_length)[:2]
   nets = make_networks(dense.obs_size, dense.action_size, HIDDEN_SIZES, 1)
@@ -122,16 +123,28 @@ def default_episodes(task: str) -> int:
   return TASK_DEFAULT_EPISODES.get(sparse.base_name(task), DEFAULT_EPISODES)
 
 
+def reward_rates(samples: np.ndarray, thresholds: dict) -> dict:
+  """The fraction of untrained steps a sparse task rewards (``quantity >= threshold``), per named
+  threshold: how sparse the task is for the warm-up's behaviour."""
+  return {name: float(np.mean(samples >= value)) for name, value in thresholds.items()}
+
+
 def calibrate(task: str, episodes: int | None = None, seed: int = 0, policies: int = DEFAULT_POLICIES,
-              episode_length: int = 100, return_samples: bool = False, physics: str | None = None) -> dict:
-  """Runs the calibration; returns its record (and the samples under ``"samples"`` if asked)."""
+              episode_length: int = 100, return_samples: bool = False, physics: str | None = None,
+              gym_version: str = "v5") -> dict:
+  """Runs the calibration; returns its record (and the samples under ``"samples"`` if asked):
+  the threshold by the paper's rule, and the untrained reward rates at it, at the paper's and at
+  the recorded calibrated threshold."""
   from mqes_jax.envs.tasks import task_backend
 
   base = sparse.base_name(task)
   physics = task_backend(base, physics)
+  if not base.startswith("gym_"):
+    gym_version = "v5"  # Brax's tasks have one definition
   episodes = default_episodes(base) if episodes is None else episodes
   t0 = time.perf_counter()
-  sample = make_sampler(base, episodes, policies, episode_length, physics=physics)
+  sample = make_sampler(base, episodes, policies, episode_length, physics=physics,
+                        gym_version=gym_version)
   samples, value = jax.device_get(sample(jax.random.key(seed)))
   seconds = time.perf_counter() - t0
   samples = np.asarray(samples)
@@ -150,13 +163,20 @@ def calibrate(task: str, episodes: int | None = None, seed: int = 0, policies: i
       "sample_mean": float(samples.mean()),
       "sample_max": float(samples.max()),
       "command": (f"mqes-jax calibrate-sparse --task {base} --episodes {episodes} --policies {policies} "
-                  f"--seed {seed}" + (f" --physics {physics}" if base.startswith("gym_") else "")),
+                  f"--seed {seed}" + (f" --physics {physics} --gym-version {gym_version}"
+                                      if base.startswith("gym_") else "")),
       "physics": physics,
+      "gym_version": gym_version,
       "date": datetime.date.today().isoformat(),
       "backend": jax.default_backend(),
       "jax": jax.__version__,
       "seconds": round(seconds, 1),
   }
+  recorded = sparse.load_thresholds().get(base, {}).get("threshold")
+  named = {"this_threshold": float(value), "paper": sparse.PAPER_THRESHOLDS[base]}
+  if recorded is not None:
+    named["calibrated"] = float(recorded)
+  record["untrained_reward_rate"] = reward_rates(samples, named)
   if return_samples:
     record["samples"] = samples
   return record
@@ -189,14 +209,19 @@ def add_arguments(parser) -> None:
   parser.add_argument("--seed", type=int, default=0, help="seed of the sampling key (default 0)")
   parser.add_argument("--physics", default=None,
                       help="physics backend (mjx or mujoco; default: the task's own, mujoco for gym_* tasks)")
+  parser.add_argument("--gym-version", default="v5", choices=("v5", "v2"),
+                      help="definition of a gym_* task (default v5; see mqes-jax train --help)")
   parser.add_argument("--write", action="store_true",
                       help=f"record the result in {os.path.relpath(sparse.THRESHOLDS_FILE)}")
 
 
 def run(ns) -> int:
   try:
+    if ns.write and ns.gym_version != "v5":
+      raise ValueError(f"--write records thresholds of the v5 tasks, got --gym-version {ns.gym_version}")
     base = sparse.base_name(ns.task)
-    record = calibrate(base, ns.episodes, ns.seed, ns.policies, physics=ns.physics)
+    record = calibrate(base, ns.episodes, ns.seed, ns.policies, physics=ns.physics,
+                       gym_version=ns.gym_version)
   except ValueError as e:
     print(f"mqes-jax calibrate-sparse: error: {e}", file=sys.stderr)
     return 2

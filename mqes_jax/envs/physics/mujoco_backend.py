@@ -73,19 +73,19 @@ class _HostBatches:
       # no more threads than simulations: idle threads only add synchronisation
       nthread = min(self.threads or os.cpu_count() or 1, n)
       batch = mujoco.batch.Batch(self.model, nsim=n, nthread=nthread, persistent=persistent)
-      for name in self.readouts:  # a derived field is copied out only by calls after it is bound
-        if name not in self.post_constraint:
-          batch.bind(name)
-      self._batches[key] = batch
+      # Live views, made once (a derived field is copied out only by calls after it is bound).
+      views = {name: batch.bind(name) for name in (*self.readouts, "qpos", "qvel", "ctrl")
+               if name not in self.post_constraint}
+      self._batches[key] = (batch, views, batch.warning)  # a live view, read per call
     return self._batches[key]
 
-  def _read(self, batch, n, post):
+  def _read(self, views, n, post):
     his, los = [], []
     for name in self.readouts:
       if name in self.post_constraint:
         x = post[name] if post is not None else np.zeros((n,) + self.shapes[name])
       else:
-        x = np.asarray(batch.bind(name))
+        x = views[name]
       hi, lo = _split64(np.asarray(x, np.float64).reshape(n, -1))
       his.append(hi)
       los.append(lo)
@@ -97,13 +97,13 @@ class _HostBatches:
     qvel_offset = np.asarray(qvel_offset, np.float64).reshape(-1, self.model.nv)
     n = qpos_offset.shape[0]
     with self._lock:
-      batch = self._batch(n, persistent=False)
+      batch, views, _ = self._batch(n, persistent=False)
       batch.reset(stage=mujoco.mjtStage.mjSTAGE_NONE)
-      batch.bind("qpos")[:] = self.model.qpos0 + qpos_offset
-      batch.bind("qvel")[:] = qvel_offset  # Gymnasium's init_qvel is zero
+      views["qpos"][:] = self.model.qpos0 + qpos_offset
+      views["qvel"][:] = qvel_offset  # Gymnasium's init_qvel is zero
       batch.forward()
       rows = np.array(batch.state)
-      hi, lo = self._read(batch, n, None)
+      hi, lo = self._read(views, n, None)
     words = rows.view(np.uint32)
     return (words.reshape(lead + words.shape[1:]), hi.reshape(lead + hi.shape[1:]),
             lo.reshape(lead + lo.shape[1:]))
@@ -115,21 +115,21 @@ class _HostBatches:
     ctrl = np.asarray(ctrl, np.float64).reshape(-1, self.model.nu)
     n = rows.shape[0]
     with self._lock:
-      batch = self._batch(n, persistent=bool(self.post_constraint))
+      batch, views, warnings = self._batch(n, persistent=bool(self.post_constraint))
       batch.state[:] = rows
-      batch.bind("ctrl")[:] = ctrl
-      warnings_before = batch.warning[:, _INSTABILITY_WARNINGS, 1].copy()
+      views["ctrl"][:] = ctrl
+      warnings_before = warnings[:, _INSTABILITY_WARNINGS, 1]  # (a copy: fancy indexing)
       unstable = np.zeros(n, bool)
       try:
         batch.step(nstep=self.frame_skip)
       except mujoco.batch.SimulationError as e:
         unstable[np.asarray(e.ids, int)] = True
-      unstable |= np.any(batch.warning[:, _INSTABILITY_WARNINGS, 1] > warnings_before, axis=1)
+      unstable |= np.any(warnings[:, _INSTABILITY_WARNINGS, 1] > warnings_before, axis=1)
       t_post = time.perf_counter()
       post = self._post_constraint(batch, n) if self.post_constraint else None
       self.host_seconds["post_constraint"] += time.perf_counter() - t_post
       rows = np.array(batch.state)
-      hi, lo = self._read(batch, n, post)
+      hi, lo = self._read(views, n, post)
     words = rows.view(np.uint32)
     self.simulations_stepped += n
     self.host_seconds["step"] += time.perf_counter() - t0
