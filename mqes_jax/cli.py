@@ -111,7 +111,9 @@ def build_parser() -> argparse.ArgumentParser:
   from mqes_jax.config import LearningHyperparams, TrainConfig
   from mqes_jax.exploration import ExplorationSettings
 
-  parser = _Parser(prog="mqes-jax", description="MQES and its baselines on Brax MJX tasks.")
+  parser = _Parser(prog="mqes-jax", description=(
+      "MQES and its baselines (SAC, DSAC, OAC, DOAC) on the paper's MuJoCo tasks: Gymnasium's v5 "
+      "or gym's v2 definitions, on MuJoCo C or MJX, and Brax's MJX versions."))
   sub = parser.add_subparsers(dest="command")
 
   train = sub.add_parser("train", help="train one configuration over one or more seeds",

@@ -3,7 +3,8 @@
 Source: "MQES: Max-Q Entropy Search", Table 3 ("Average return over 5 seeds with one standard
 deviation at corresponding training step"), copied from /work/shared/paper/MQES-paper.txt and
 checked against /work/shared/docs/protocol.md. The paper ran gym's v2 MuJoCo tasks (100-step
-episodes); this project runs Brax MJX tasks, so the numbers compare only loosely.
+episodes); this project's gym_* tasks with gym_version = "v2" are those tasks, as far as
+Gymnasium's files allow (docs/gym_tasks.md), and Brax's MJX tasks compare only loosely.
 
 Keys are this project's task and algorithm names; values are (mean, std) over 5 seeds.
 """
