@@ -171,6 +171,29 @@ def test_calibration_is_reproducible_and_the_empirical_quantile():
   json.dumps({k: v for k, v in a.items() if k != "samples"})  # the record is one JSON line
 
 
+def test_calibration_reports_the_untrained_reward_rate_of_each_threshold():
+  # gym v2 Hopper on MuJoCo C: the rate at a threshold is the fraction of the sampled steps at or
+  # above it, recomputed here from the samples; at the computed 99.9% quantile it is about 0.1%.
+  r = calibration.calibrate("gym_hopper", episodes=20, policies=2, episode_length=50,
+                            return_samples=True, gym_version="v2")
+  samples = r["samples"]
+  rates = r["untrained_reward_rate"]
+  assert set(rates) == {"this_threshold", "paper", "calibrated"}
+  assert rates["paper"] == np.mean(samples >= sparse.PAPER_THRESHOLDS["gym_hopper"])
+  assert rates["calibrated"] == np.mean(samples >= sparse.threshold("gym_hopper", "calibrated"))
+  assert 0 < rates["this_threshold"] <= 2 / samples.size + 1e-3
+  assert r["gym_version"] == "v2" and "--gym-version v2" in r["command"]
+
+
+def test_calibrate_cli_refuses_to_record_v2_thresholds(capsys):
+  import argparse
+
+  parser = argparse.ArgumentParser()
+  calibration.add_arguments(parser)
+  assert calibration.run(parser.parse_args(["--task", "gym_hopper", "--gym-version", "v2", "--write"])) == 2
+  assert "--write records thresholds of the v5 tasks" in capsys.readouterr().err
+
+
 def test_calibrate_cli_rejects_unknown_task(capsys):
   import argparse
 

@@ -173,7 +173,9 @@ def calibrate(task: str, episodes: int | None = None, seed: int = 0, policies: i
       "seconds": round(seconds, 1),
   }
   recorded = sparse.load_thresholds().get(base, {}).get("threshold")
-  named = {"this_threshold": float(value), "paper": sparse.PAPER_THRESHOLDS[base]}
+  named = {"this_threshold": float(value)}
+  if base in sparse.PAPER_THRESHOLDS:
+    named["paper"] = sparse.PAPER_THRESHOLDS[base]
   if recorded is not None:
     named["calibrated"] = float(recorded)
   record["untrained_reward_rate"] = reward_rates(samples, named)
