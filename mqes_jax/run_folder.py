@@ -85,13 +85,16 @@ def flatten(record: dict[str, Any]) -> dict[str, Any]:
   return out
 
 
-def differences(old: dict[str, Any], new: dict[str, Any], defaults: dict[str, Any]) -> list[str]:
+def differences(old: dict[str, Any], new: dict[str, Any], defaults: dict[str, Any],
+                retired: dict[str, Any] | None = None) -> list[str]:
   """``"name: old -> new"`` for each setting whose value differs between two run records. A
   setting the old record lacks is taken at its default in ``defaults``: a setting is added with
-  the default that keeps the earlier behaviour, so older run folders still resume."""
+  the default that keeps the earlier behaviour, so older run folders still resume. ``retired``:
+  settings that no longer exist, with the value at which an old record's is today's behaviour."""
   old, new, defaults = flatten(old), flatten(new), flatten(defaults)
+  retired = retired or {}
   out = []
-  for name in list(new) + [k for k in old if k not in new]:
+  for name in list(new) + [k for k in old if k not in new and old[k] != retired.get(k, "<unset>")]:
     before = old.get(name, defaults.get(name, "<unset>"))
     after = new.get(name, "<unset>")
     if before != after:
@@ -103,7 +106,8 @@ def _text(v) -> str:
   return v if isinstance(v, str) and v.startswith("<") else json.dumps(v)
 
 
-def conflict(folder: Path, record: dict[str, Any], defaults: dict[str, Any]) -> str | None:
+def conflict(folder: Path, record: dict[str, Any], defaults: dict[str, Any],
+             retired: dict[str, Any] | None = None) -> str | None:
   """Why ``folder`` cannot take the run described by ``record`` (None: it can: it is empty or new,
   or it holds this very run, finished or not)."""
   config = folder / "config.json"
@@ -116,7 +120,7 @@ def conflict(folder: Path, record: dict[str, Any], defaults: dict[str, Any]) -> 
     return f"{config} cannot be read ({e})"
   if not isinstance(old, dict):
     return f"{config} does not hold a run's settings"
-  diff = differences(old, record, defaults)
+  diff = differences(old, record, defaults, retired)
   return f"{folder} holds a run with other settings ({'; '.join(diff)})" if diff else None
 
 

@@ -218,19 +218,43 @@ def agreed(flag: bool) -> bool:
   return bool(multihost_utils.broadcast_one_to_all(np.int32(bool(flag))))
 
 
+def _sparse_tasks(config: TrainConfig, grid) -> list[str]:
+  from mqes_jax.envs.sparse import strip_sparse
+
+  tasks = member_tasks(grid) or (config.task,)
+  return [t for t in tasks if strip_sparse(t) != t]
+
+
 def _run_record(config: TrainConfig, grid) -> dict:
-  return json.loads(json.dumps(config.to_dict() | ({"grid": list(grid)} if grid else {})))
+  """config.json's content. A sparse task's thresholds are recorded as used (``None`` resolved
+  to the task's own kind), so the record says which ran."""
+  record = config.to_dict()
+  sparse = _sparse_tasks(config, grid)
+  if sparse and config.sparse_thresholds is None:
+    from mqes_jax.envs.sparse import default_thresholds, strip_sparse
+
+    record["sparse_thresholds"] = default_thresholds(strip_sparse(sparse[0]))
+  return json.loads(json.dumps(record | ({"grid": list(grid)} if grid else {})))
 
 
-def _default_record() -> dict:
-  """The record of a default config: what a setting missing from an older config.json was."""
-  return _run_record(TrainConfig(), None)
+def _default_record(config: TrainConfig, grid) -> dict:
+  """What a setting missing from an older config.json was: the default config's, and for a
+  sparse task the calibrated thresholds (the only kind before ``sparse_thresholds``)."""
+  record = _run_record(TrainConfig(), None)
+  if _sparse_tasks(config, grid):
+    record["sparse_thresholds"] = "calibrated"
+  return record
+
+
+RETIRED_SETTINGS = {"gym_model": "v5"}
+"""Settings older config.json files may hold, at the value that means today's defaults."""
 
 
 def folder_conflict(config: TrainConfig, out_dir, grid: Sequence[dict] | None = None) -> str | None:
   """Why ``out_dir`` cannot hold this run (another run's settings, files without a config.json),
   or None; reads only, so a sweep checks every cell before its first compile."""
-  return run_folder.conflict(Path(out_dir), _run_record(config, grid), _default_record())
+  return run_folder.conflict(Path(out_dir), _run_record(config, grid), _default_record(config, grid),
+                             RETIRED_SETTINGS)
 
 
 def _count(v) -> int:

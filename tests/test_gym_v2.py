@@ -190,3 +190,28 @@ def test_every_task_has_a_v2_definition():
   for name in SPECS:
     v2 = gym_spec(name, "v2")
     assert v2.gym_id.endswith("-v2") and "cfrc_ext" not in v2.readouts
+
+
+def test_older_run_folders_resume_only_with_the_thresholds_they_used(tmp_path):
+  import json
+
+  from mqes_jax.runner import _run_record, folder_conflict
+
+  def older_record(config):  # config.json as written before gym_version and sparse_thresholds
+    record = _run_record(config, None)
+    for name in ("gym_version", "sparse_thresholds", "eval_final_epochs"):
+      record.pop(name)
+    return record | {"gym_model": "v5"}
+
+  for task, resumes_by_default in (("gym_hopper", True), ("gym_sparse_hopper", False)):
+    folder = tmp_path / task
+    folder.mkdir()
+    (folder / "config.json").write_text(json.dumps(older_record(TrainConfig(task=task))))
+    why = folder_conflict(TrainConfig(task=task), folder)
+    if resumes_by_default:
+      assert why is None, why
+    else:  # it ran the calibrated threshold; today's default would be the paper's
+      assert 'sparse_thresholds: "calibrated" -> "paper"' in why
+      assert folder_conflict(TrainConfig(task=task, sparse_thresholds="calibrated"), folder) is None
+  assert _run_record(TrainConfig(task="gym_sparse_hopper"), None)["sparse_thresholds"] == "paper"
+  assert _run_record(TrainConfig(task="sparse_hopper"), None)["sparse_thresholds"] == "calibrated"
