@@ -233,6 +233,9 @@ class TrainConfig:
           f"{self.episode_length * self.num_envs}")
     if self.warmup_steps is not None and self.warmup_steps > self.steps:
       raise UserError(f"warmup_steps must be in [0, steps={self.steps}], got {self.warmup_steps}")
+    if self.gym_version != "v5" and not self.task.startswith("gym_"):
+      raise UserError(f"gym_version={self.gym_version!r} applies to the gym_* tasks only, got task "
+                      f"{self.task!r}; e.g. gym_{self.task}")
     if any(getattr(self, name) is not None for name in PHYSICS_FIELDS):
       from mqes_jax.envs import check_physics_task
 

@@ -184,6 +184,8 @@ def test_the_version_and_thresholds_are_recorded_and_labelled():
       "gym_sparse_hopper [physics=mujoco, gym_version=v5, sparse_thresholds=calibrated]")
   with pytest.raises(ValueError, match="gym_version must be one of 'v5', 'v2', got 'v3'"):
     TrainConfig(gym_version="v3").validate()
+  with pytest.raises(ValueError, match="gym_version='v2' applies to the gym_\\* tasks only, got task 'hopper'"):
+    TrainConfig(task="hopper", gym_version="v2").validate()
 
 
 def test_every_task_has_a_v2_definition():
