@@ -8,17 +8,20 @@ Typed PRNG keys are stored as their raw ``key_data`` and re-wrapped on restore.
 
 Damage is survivable: the two newest checkpoints are kept, and orbax writes each to a temporary
 directory that it renames when complete, so a kill or a full disk mid-write leaves the previous
-ones intact (the temporary is removed when the next manager opens the folder). On resume, a
+ones intact (``remove_unfinished`` removes the temporary when the run restarts). On resume, a
 checkpoint that cannot be read, or whose arrays differ from their digest (a flipped byte reads
 back without any error from TensorStore), is named in one line and set aside, and the previous
-one is used (``restore_newest_readable``).
+one is used (``restore_newest_readable``). What orbax, asyncio and TensorStore log meanwhile (a
+traceback per array that failed to read) goes to ``RUN_DIR/recovery.log``, not the terminal.
 """
 
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import math
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -35,6 +38,14 @@ KEEP = 2
 UNREADABLE = ".unreadable-checkpoints"
 """Where unreadable checkpoints are set aside (in the run folder): new ones must not rank below
 them."""
+RECOVERY_LOG = "recovery.log"
+"""The run folder's log of what reading or cleaning up its checkpoints went through: the full
+errors of an unreadable checkpoint, and what orbax and TensorStore logged meanwhile."""
+UNFINISHED_MARK = ocp.path.atomicity_types.TMP_DIR_SUFFIX
+"""In the name of the temporary folder of a checkpoint write that has not finished."""
+_LIBRARY_LOGGERS = ("absl", "asyncio", "orbax", "tensorstore")
+"""Loggers of the libraries under a checkpoint read (orbax logs through absl's)."""
+_LOG = logging.getLogger("mqes_jax.checkpoint")
 
 
 def _is_key(x) -> bool:
@@ -74,8 +85,11 @@ def acting_params(states) -> dict[str, Any]:
 def _manager(run_dir) -> ocp.CheckpointManager:
   return ocp.CheckpointManager(
       Path(run_dir).absolute() / "checkpoints",
+      # Temporaries are removed by ``remove_unfinished`` once, before any manager opens: orbax's
+      # own clean-up runs in the background of every manager, and two of them removing one
+      # temporary at once log each other's missing files as errors.
       options=ocp.CheckpointManagerOptions(max_to_keep=KEEP, create=True,
-                                           cleanup_tmp_directories=True),
+                                           cleanup_tmp_directories=False),
       item_names=("state", "params", "digest"),
   )
 
@@ -151,26 +165,83 @@ def _quiet_asyncio():
     logger.setLevel(level)
 
 
+@contextlib.contextmanager
+def _logs_to(path: Path):
+  """While the block runs, what orbax (through absl), asyncio, TensorStore and this module log
+  goes to the file ``path`` (created only if something is logged), not to the terminal: a failed
+  read logs a traceback per array, each repeating its TensorStore spec, and the caller has said
+  what failed in one line."""
+  handler = logging.FileHandler(path, delay=True)
+  handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s: %(message)s"))
+  loggers = [logging.getLogger(name) for name in (*_LIBRARY_LOGGERS, _LOG.name)]
+  propagate = [logger.propagate for logger in loggers]
+  for logger in loggers:
+    logger.addHandler(handler)
+    logger.propagate = False
+  try:
+    yield
+  finally:
+    gc.collect()  # the futures of failed reads log their errors when collected: now, not later
+    for logger, before in zip(loggers, propagate, strict=True):
+      logger.removeHandler(handler)
+      logger.propagate = before
+    handler.close()
+
+
+def _log_path(run_dir) -> Path:
+  """``RUN_DIR/recovery.log``; with several processes, one file each."""
+  suffix = f".process_{jax.process_index()}" if jax.process_count() > 1 else ""
+  return Path(run_dir) / f"{Path(RECOVERY_LOG).stem}{suffix}{Path(RECOVERY_LOG).suffix}"
+
+
+def remove_unfinished(run_dir, log: Callable[[str], None] = print) -> list[Path]:
+  """Removes the temporary folders of checkpoint writes that never finished (a run killed while
+  saving leaves one: ``checkpoints/EPOCH.orbax-checkpoint-tmp``), saying so in one line; returns
+  them. Their data was never complete, and an earlier checkpoint is intact. Call it where no other
+  process writes the run folder, before any checkpoint manager opens it."""
+  folder = Path(run_dir) / "checkpoints"
+  unfinished = sorted(p for p in folder.glob(f"*{UNFINISHED_MARK}*")) if folder.is_dir() else []
+  if not unfinished:
+    return []
+  with _logs_to(_log_path(run_dir)):
+    for p in unfinished:
+      _LOG.warning("removing %s: a checkpoint write that did not finish", p)
+      shutil.rmtree(p) if p.is_dir() else p.unlink()
+  epochs = ", ".join(p.name.split(UNFINISHED_MARK)[0] for p in unfinished)
+  log(f"removed {len(unfinished)} unfinished checkpoint write(s) in {folder} (epoch {epochs}): "
+      f"the run stopped while saving; the earlier checkpoints are intact")
+  return unfinished
+
+
+def _recorded_digest(manager, step: int) -> dict | None:
+  """Checkpoint ``step``'s digest, {item: {array name: checksum}} (None: written without one)."""
+  if not (Path(manager.directory) / str(step) / "digest").exists():
+    return None
+  return manager.restore(step, args=ocp.args.Composite(digest=ocp.args.JsonRestore()))["digest"]
+
+
 def _restore_item(run_dir, item: str, like, step: int | None):
   """Item ``item`` of checkpoint ``step`` (None: the newest), shaped like ``like``, checked
-  against its digest where the checkpoint has one; (tree, step)."""
+  against its digest where the checkpoint has one; (tree, step). Arrays that ``like`` has and the
+  checkpoint's digest does not list (a state field added since it was written, whose initial
+  value is zero) are zeros."""
   with _manager(run_dir) as manager, _quiet_asyncio():
     step = manager.latest_step() if step is None else step
     if step is None:
       raise FileNotFoundError(f"no checkpoint under {run_dir}/checkpoints")
     abstract = jax.eval_shape(keys_to_data, like)
-    args = {item: ocp.args.StandardRestore(abstract)}
-    has_digest = (Path(manager.directory) / str(step) / "digest").exists()
-    if has_digest:
-      args["digest"] = ocp.args.JsonRestore()
-    restored = manager.restore(step, args=ocp.args.Composite(**args))
-  if has_digest:
-    expected, found = restored["digest"][item], digest(restored[item])
+    recorded = _recorded_digest(manager, step)
+    if recorded is not None:
+      abstract = {k: v for k, v in abstract.items() if k in recorded[item]}
+    restored = manager.restore(step, args=ocp.args.Composite(
+        **{item: ocp.args.StandardRestore(abstract)}))[item]
+  if recorded is not None:
+    expected, found = recorded[item], digest(restored)
     bad = [k for k in found if expected.get(k) != found[k]]
     if bad or set(expected) != set(found):
       example = (bad or ["a missing one"])[0]
       raise ValueError(f"{len(bad)} array(s) differ from their checksum, e.g. {example}")
-  return data_to_keys(restored[item], like), step
+  return data_to_keys(restored, like), step
 
 
 def restore_states(run_dir, like_states, epochs_done: int | None = None):
@@ -180,29 +251,36 @@ def restore_states(run_dir, like_states, epochs_done: int | None = None):
 
 def restore_newest_readable(run_dir, like_states, log: Callable[[str], None] = print):
   """(states, epoch) of the newest checkpoint that reads back intact. Each one that does not is
-  named in one line with the reason, and once an older one has been read, set aside to
+  named in one line with the reason (its full error, and what orbax logged, go to
+  ``RUN_DIR/recovery.log``), and once an older one has been read, set aside to
   ``RUN_DIR/.unreadable-checkpoints`` (new checkpoints must not rank below a broken one). When none
   can be read, raises ``UserError`` saying how to start afresh."""
   epochs = sorted(all_epochs(run_dir), reverse=True)
   if not epochs:
     raise FileNotFoundError(f"no checkpoint under {run_dir}/checkpoints")
-  reasons = []
+  details, reasons = _log_path(run_dir), []
   for i, epoch in enumerate(epochs):
+    path = Path(run_dir) / "checkpoints" / str(epoch)
     try:
-      states, _ = restore_states(run_dir, like_states, epoch)
-    except Exception as e:  # noqa: BLE001 -- whatever fails to read makes this checkpoint unusable
+      with _logs_to(details):
+        try:
+          states, _ = restore_states(run_dir, like_states, epoch)
+        except Exception as e:
+          _LOG.error("checkpoint %s cannot be read", path, exc_info=e)
+          raise
+    except Exception as e:  # noqa: BLE001
       why = one_line(_root_cause(e))
       reasons.append(f"epoch {epoch}: {why}")
       if i + 1 < len(epochs):
-        log(f"checkpoint {Path(run_dir) / 'checkpoints' / str(epoch)} cannot be read ({why}); "
-            f"trying the previous one (epoch {epochs[i + 1]})")
+        log(f"checkpoint {path} cannot be read ({why}); trying the previous one (epoch "
+            f"{epochs[i + 1]}); details in {details}")
       continue
     for bad in epochs[:i]:
       _set_aside(run_dir, bad)
     return states, epoch
   raise UserError(f"no checkpoint in {Path(run_dir) / 'checkpoints'} can be read "
-                  f"({'; '.join(reasons)}); pass --overwrite to move this run aside and start "
-                  f"afresh")
+                  f"({'; '.join(reasons)}; details in {details}); pass --overwrite to move this "
+                  f"run aside and start afresh")
 
 
 def _root_cause(e: BaseException) -> BaseException:

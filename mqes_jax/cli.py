@@ -13,6 +13,8 @@ import typing
 from collections.abc import Sequence
 from typing import Any
 
+from mqes_jax.run_folder import CHECKPOINT_EVERY_S
+
 DEFAULT_OUT = "runs/default"
 
 # Subcommands that live in their own modules: each module defines
@@ -124,6 +126,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="start afresh: move the run --out holds, if any, aside to "
                           "OUT/.replaced/N (without it, a run with other settings is refused)")
   train.add_argument("--no-progress", action="store_true", help="no progress bar")
+  train.add_argument("--checkpoint-every", type=float, default=CHECKPOINT_EVERY_S, metavar="SECONDS",
+                     help="seconds between checkpoints (0: after every chunk of epochs; default: "
+                          f"{CHECKPOINT_EVERY_S:g}); the run's end is always checkpointed")
 
   import importlib
 
@@ -145,14 +150,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cmd_train(ns) -> int:
+  from mqes_jax.errors import UserError
   from mqes_jax.runner import train_run
 
   config = _config_from_args(ns).validate()  # a UserError names every bad setting
+  every = ns.checkpoint_every
+  if not every >= 0:  # NaN too
+    raise UserError(f"--checkpoint-every must be a number of seconds >= 0, got {every}")
   out = ns.out or os.path.join(DEFAULT_OUT, f"{config.task}-{config.algo}")
   print(f"training {config.algo} on {config.task}: {config.seeds} seed(s) x {config.steps:,} steps -> {out}",
         file=sys.stderr)
   result = train_run(config, out, progress=not ns.no_progress,
-                     log=lambda m: print(m, file=sys.stderr), overwrite=ns.overwrite)
+                     log=lambda m: print(m, file=sys.stderr), overwrite=ns.overwrite,
+                     checkpoint_every_s=every)
   summary = result.summary
   print(f"results: {out}/metrics.csv (per-epoch metrics), {out}/config.json, {out}/summary.json",
         file=sys.stderr)

@@ -27,6 +27,8 @@ LOCK = ".lock"
 REPLACED = ".replaced"
 PARAMS_SPEC = "params_spec.json"
 """The shapes of a run's acting params (``acting.params_spec``): loading them builds no environment."""
+CHECKPOINT_EVERY_S = 300.0
+"""Seconds between a run's checkpoints unless told otherwise (``--checkpoint-every``)."""
 RUN_FILES = ("config.json", PARAMS_SPEC, "metrics.csv", "summary.json", "checkpoints")
 """What a run writes; a folder holding any of them without a config.json is not taken over."""
 

@@ -37,7 +37,7 @@ from mqes_jax.members import (  # grid_members, member_inputs: also imported fro
     member_name,
     member_tasks,
 )
-from mqes_jax.train import NONFINITE_COUNTS, Trainer, make_trainer
+from mqes_jax.train import DIVERGENCE_COUNTS, Trainer, make_trainer
 
 LEADING_COLUMNS = ("seed", "epoch", "env_steps", "eval_return", "train_return")
 
@@ -239,30 +239,40 @@ def _count(v) -> int:
 
 
 def diverged_members(rows: Sequence[dict], members: Sequence[dict]) -> list[dict]:
-  """The members with a non-finite loss, Q-value or transition in any row: each member's label
-  with ``epoch`` (the first such epoch) and the totals of the counts (``NONFINITE_COUNTS``)."""
+  """The members with a non-finite loss, Q-value or transition, or a |Q| past the bound, in any
+  row: each member's label with ``epoch`` (the first such epoch), the totals of the counts
+  (``DIVERGENCE_COUNTS``) and, where ``stop_diverged`` stopped its learning,
+  ``learning_stopped_epoch`` (the epoch of the first gradient step not applied)."""
   found = {}
   for r in rows:
-    counts = {k: r.get(k) for k in NONFINITE_COUNTS}
+    counts = {k: r.get(k) for k in DIVERGENCE_COUNTS}
     if not any(_count(v) > 0 for v in counts.values()):
       continue
     key = member_key(r, members[0])
     entry = found.setdefault(key, {**{k: r[k] for k in members[0]}, "epoch": r["epoch"],
-                                   **{k: 0 for k in NONFINITE_COUNTS}})
+                                   **{k: 0 for k in DIVERGENCE_COUNTS}})
     entry["epoch"] = min(entry["epoch"], r["epoch"])
     for k, v in counts.items():
       entry[k] += _count(v)
+  for r in rows:
+    entry = found.get(member_key(r, members[0]))
+    if entry is not None and _count(r.get("skipped_updates")) > 0:
+      entry["learning_stopped_epoch"] = min(entry.get("learning_stopped_epoch", r["epoch"]),
+                                            r["epoch"])
   order = [member_key(m, members[0]) for m in members]
   return sorted(found.values(),
                 key=lambda e: order.index(member_key(e, members[0])))
 
 
 def divergence_warning(entry: dict) -> str:
-  label = {k: v for k, v in entry.items() if k not in ("epoch", *NONFINITE_COUNTS)}
+  label = {k: v for k, v in entry.items()
+           if k not in ("epoch", "learning_stopped_epoch", *DIVERGENCE_COUNTS)}
+  stopped = entry.get("learning_stopped_epoch")
   return (f"warning: {member_name(label)} diverged at epoch {entry['epoch']}: "
           f"{entry['nonfinite_updates']} gradient step(s) with a non-finite loss or Q-value, "
+          f"{entry['q_over_bound_updates']} with |Q| past the reward-scale bound (q_bound), "
           f"{entry['nonfinite_transitions']} non-finite transition(s) left out of the replay "
-          f"buffer")
+          f"buffer" + (f"; its learning stopped at epoch {stopped}" if stopped else ""))
 
 
 def _parse_cell(text: str):
@@ -289,7 +299,7 @@ def _read_rows(path: Path, last_epoch: int) -> list[dict]:
 
 
 def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = True, log=print,
-              resume: bool = True, checkpoint_every_s: float | None = 300.0, devices=None,
+              resume: bool = True, checkpoint_every_s: float | None = run_folder.CHECKPOINT_EVERY_S, devices=None,
               max_chunks: int | None = None, grid: Sequence[dict] | None = None,
               stop_at: float | None = None, overwrite: bool = False) -> RunResult:
   """Trains ``config.seeds`` seeds of one configuration as one program; writes to ``out_dir``:
@@ -323,10 +333,13 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
     if agreed(bool(conflict) and resume and not overwrite):
       raise run_folder.refusal(conflict or f"{out} holds another run")
     if writer:
+      from mqes_jax import checkpoint
+
       remove_stale_temporaries(out)
       held = any((out / name).exists() for name in run_folder.RUN_FILES)
       if held and (overwrite or not resume):  # (a conflict without them was refused above)
         log(f"{out}: moved the earlier run to {run_folder.move_aside(out)}; starting afresh")
+      checkpoint.remove_unfinished(out, log)
     if jax.process_count() > 1:
       from jax.experimental import multihost_utils
 
@@ -447,7 +460,8 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
       "seeds": [m["seed"] for m in members],
       **({"grid": [{k: v for k, v in m.items() if k != "seed"} for m in members]} if grid else {}),
       "final_eval_return": [final.get(member_key(m, members[0])) for m in members],
-      # members with a non-finite loss, Q-value or transition, and the first epoch it happened
+      # members with a non-finite loss, Q-value or transition, or |Q| past the bound, and the
+      # first epoch it happened
       "diverged": diverged_members(rows, members),
       "env_steps_per_seed": config.steps,
       "compile_s": round(compile_s, 2),

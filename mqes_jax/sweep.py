@@ -204,7 +204,7 @@ def check_cell_folders(sweep: Sweep) -> None:
                     f"choose another --out")
 
 
-def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s: float | None = 300.0,
+def run_sweep(sweep: Sweep, progress: bool = True, log=print, checkpoint_every_s: float | None = run_folder.CHECKPOINT_EVERY_S,
               stop_at: float | None = None, overwrite: bool = False) -> dict:
   """Runs the cells in order (finished ones are skipped, interrupted ones resume). ``stop_at``: a
   wall-clock deadline (``time.time()``); cells stop checkpointed before it, later cells wait. A cell
@@ -279,7 +279,8 @@ def add_arguments(parser) -> None:
   parser.add_argument("--steps", type=int, default=None, help="override every cell's steps")
   parser.add_argument("--tasks", default=None, help="comma-separated subset of tasks")
   parser.add_argument("--algos", default=None, help="comma-separated subset of algorithms")
-  parser.add_argument("--checkpoint-every", type=float, default=300.0, help="seconds between checkpoints")
+  parser.add_argument("--checkpoint-every", type=float, default=run_folder.CHECKPOINT_EVERY_S,
+                      help="seconds between checkpoints")
   parser.add_argument("--share-programs", action="store_true",
                       help="run all algorithms of a task as members of one program "
                            "(as the file's share_programs = true)")

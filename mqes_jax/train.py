@@ -71,6 +71,11 @@ class SeedState:
   task_index: jax.Array
   """Index into ``Trainer.member_tasks``: the task (of a task and its sparse variant) whose reward this
   member is trained and evaluated on."""
+  max_abs_reward: jax.Array
+  """The largest |reward| of the transitions stored so far: the reward scale of ``q_bound``."""
+  learning_stopped: jax.Array
+  """True once ``stop_diverged`` has stopped this member's learning (its gradient steps are no
+  longer applied)."""
 
 
 class Trainer(NamedTuple):
@@ -106,9 +111,13 @@ DIVERGENCE_METRICS = ("critic_loss", "actor_loss", "q_mean")
 NONFINITE_COUNTS = ("nonfinite_updates", "nonfinite_transitions")
 """Per-epoch counts (metrics.csv columns): gradient steps with a non-finite DIVERGENCE_METRICS
 value, and environment transitions with a NaN or inf (left out of the replay buffer)."""
-EPOCH_COUNTS = (*NONFINITE_COUNTS, "physics_unstable")
+DIVERGENCE_COUNTS = (*NONFINITE_COUNTS, "q_over_bound_updates")
+"""Per-epoch counts of which any above zero marks a member diverged: ``NONFINITE_COUNTS``, and
+gradient steps with finite values whose |q_mean| passed ``q_bound`` (Q growing without bound)."""
+EPOCH_COUNTS = (*DIVERGENCE_COUNTS, "physics_unstable", "skipped_updates")
 """Step metrics summed over an epoch rather than averaged (``physics_unstable``: simulations the
-physics backend flagged unstable, reported by the Gymnasium tasks only)."""
+physics backend flagged unstable, reported by the Gymnasium tasks only; ``skipped_updates``:
+gradient steps not applied since the member diverged, with ``stop_diverged`` only)."""
 
 
 def _adam():
@@ -358,6 +367,8 @@ def init_state(loop: Loop, key, learning=None, exploration=None, behaviour_index
       grad_steps=jnp.zeros((), jnp.int32),
       behaviour_index=jnp.asarray(behaviour_index, jnp.int32),
       task_index=jnp.asarray(task_index, jnp.int32),
+      max_abs_reward=jnp.zeros((), jnp.float32),
+      learning_stopped=jnp.zeros((), bool),
   )
 
 
@@ -409,6 +420,38 @@ def _step_with_evaluation(loop: Loop, state: SeedState, action, evaluation_in):
   return stepped, episodes
 
 
+def q_bound(loop: Loop, state: SeedState, alpha):
+  """|Q| past which a member counts as diverged: ``q_bound_factor`` times the largest discounted
+  return that the rewards stored so far allow, (max |r| + alpha |A|) / (1 - gamma). alpha |A| is
+  the scale of the soft return's entropy bonus -alpha log pi: the temperature holds the policy's
+  entropy near the target -|A|, and below |A| log 2 (the uniform policy's) it cannot rise."""
+  bonus = alpha * abs(loop.target_entropy)
+  return loop.config.q_bound_factor * (state.max_abs_reward + bonus) / (1 - state.learning.gamma)
+
+
+_LEARNED_FIELDS = ("actor_params", "critic_params", "target_critic_params", "log_alpha",
+                   "actor_opt_state", "critic_opt_state", "alpha_opt_state", "grad_steps")
+"""The ``SeedState`` fields a gradient step (``update``) writes."""
+
+
+def _checked_step(loop: Loop, before: SeedState, after: SeedState, metrics: dict):
+  """A gradient step's divergence flags and ``q_bound``, added to its metrics; with
+  ``stop_diverged``, the step is not applied once the member has diverged, at this step or before
+  (its metrics are then those of the parameters it stopped with)."""
+  finite = functools.reduce(jnp.logical_and, [jnp.isfinite(metrics[k]) for k in DIVERGENCE_METRICS])
+  bound = q_bound(loop, before, metrics["alpha"])
+  over = finite & (jnp.abs(metrics["q_mean"]) > bound)
+  taken = ~before.learning_stopped  # False only with stop_diverged
+  flags = {"q_bound": bound, "nonfinite_update": taken & ~finite, "q_over_bound_update": taken & over}
+  if not loop.config.stop_diverged:
+    return after, metrics | flags
+  stopped = before.learning_stopped | ~finite | over
+  kept = {f: jax.tree.map(lambda new, old: jnp.where(stopped, old, new), getattr(after, f),
+                          getattr(before, f)) for f in _LEARNED_FIELDS}
+  return (after.replace(**kept, learning_stopped=stopped),
+          metrics | flags | {"skipped_update": stopped})
+
+
 def _learn_steps(loop: Loop, state: SeedState, learn, k_update):
   """One gradient step per environment step just taken, one after another, if ``learn`` (an
   unbatched bool: a real branch); NaN metrics otherwise."""
@@ -416,7 +459,8 @@ def _learn_steps(loop: Loop, state: SeedState, learn, k_update):
 
   def learn_step(state, k_update):
     k_sample, k = jax.random.split(k_update)
-    return loop.update(state, replay_buffer.sample(state.buffer, k_sample, config.batch_size), k)
+    stepped, metrics = loop.update(state, replay_buffer.sample(state.buffer, k_sample, config.batch_size), k)
+    return _checked_step(loop, state, stepped, metrics)
 
   def learn_steps(state):
     if num_envs == 1:
@@ -424,7 +468,9 @@ def _learn_steps(loop: Loop, state: SeedState, learn, k_update):
     return jax.lax.scan(learn_step, state, jax.random.split(k_update, num_envs))
 
   def skip_steps(state):
-    return state, {k: jnp.full(() if num_envs == 1 else (num_envs,), jnp.nan) for k in UPDATE_METRICS}
+    shapes = jax.eval_shape(learn_steps, state)[1]
+    return state, {k: jnp.full(v.shape, jnp.nan if v.dtype != bool else False, v.dtype)
+                   for k, v in shapes.items()}
 
   return jax.lax.cond(learn, learn_steps, skip_steps, state)
 
@@ -458,14 +504,16 @@ def env_step(loop: Loop, state: SeedState, learn, fresh, evaluation_in=None):
   add = replay_buffer.add if num_envs == 1 else replay_buffer.add_batch
   # a transition with a NaN or inf is counted, not stored
   finite = replay_buffer.all_finite(transition, batched=num_envs > 1)
+  max_abs_reward = jnp.maximum(state.max_abs_reward, jnp.max(jnp.where(finite, jnp.abs(transition.reward), 0)))
   state = state.replace(env=env, key=key, env_steps=state.env_steps + num_envs,
-                        buffer=add(state.buffer, transition, finite))
+                        buffer=add(state.buffer, transition, finite), max_abs_reward=max_abs_reward)
   state, update_metrics = _learn_steps(loop, state, learn, k_update)
-  finite_update = functools.reduce(
-      jnp.logical_and, [jnp.isfinite(update_metrics[k]) for k in DIVERGENCE_METRICS])
+  count = lambda flag: jnp.sum(learn & update_metrics.pop(flag), dtype=jnp.int32)
+  counts = dict(nonfinite_updates=count("nonfinite_update"),
+                q_over_bound_updates=count("q_over_bound_update"),
+                **({"skipped_updates": count("skipped_update")} if loop.config.stop_diverged else {}))
   step_metrics = dict(done=info.done, episode_return=info.episode_return, **update_metrics,
-                      **diagnostics,
-                      nonfinite_updates=jnp.sum(learn & ~finite_update, dtype=jnp.int32),
+                      **diagnostics, **counts,
                       nonfinite_transitions=jnp.sum(~finite, dtype=jnp.int32))
   if "physics_unstable" in stepped.metrics:  # simulations MuJoCo flagged unstable (episode ended)
     step_metrics["physics_unstable"] = stepped.metrics["physics_unstable"]

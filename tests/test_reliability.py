@@ -6,11 +6,13 @@ import csv
 import dataclasses
 import io
 import json
+import logging
 import math
 import signal
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 from unittest import mock
 
@@ -416,7 +418,8 @@ def test_damaged_newest_checkpoint_falls_back_to_the_previous_one(damage, uninte
   said = [m for m in logs if "cannot be read" in m]
   assert len(said) == 1 and "\n" not in said[0], logs
   assert said[0].startswith(f"checkpoint {tmp_path / 'checkpoints' / '6'} cannot be read (")
-  assert said[0].endswith("trying the previous one (epoch 3)")
+  assert said[0].endswith(f"trying the previous one (epoch 3); details in "
+                          f"{tmp_path / checkpoint.RECOVERY_LOG}")
   if damage == "digest":
     assert "checksum" in said[0], said[0]
   assert f"resuming {tmp_path} from epoch 3" in logs
@@ -437,39 +440,104 @@ def test_no_readable_checkpoint_is_refused_saying_how_to_start_afresh(tmp_path, 
   assert checkpoint.all_epochs(tmp_path) == [3, 6]  # left for the user to decide
 
 
+def test_leftover_temporaries_are_removed_in_one_line_and_orbax_logs_nothing(tmp_path, caplog):
+  # A killed write of a large state leaves a large temporary. orbax's own clean-up, run in the
+  # background by every manager that opens the folder, raced itself over one (each logging the
+  # files the other had removed, with a traceback); it is off, and the run removes it first.
+  unfinished = tmp_path / "checkpoints" / f"9{checkpoint.UNFINISHED_MARK}"
+  data = unfinished / f"state{checkpoint.UNFINISHED_MARK}" / "d"
+  data.mkdir(parents=True)
+  for i in range(20_000):
+    (data / f"f{i}").write_bytes(b"x")
+  with caplog.at_level(logging.WARNING):
+    assert checkpoint.all_epochs(tmp_path) == [] and checkpoint.all_epochs(tmp_path) == []
+    time.sleep(1)  # where a clean-up thread had started, its errors would be logged by now
+    assert unfinished.is_dir()  # opening the folder removes nothing
+    logs = []
+    assert checkpoint.remove_unfinished(tmp_path, logs.append) == [unfinished]
+  assert not unfinished.exists() and not caplog.records, [r.getMessage() for r in caplog.records]
+  said = (f"removed 1 unfinished checkpoint write(s) in {tmp_path / 'checkpoints'} (epoch 9): "
+          f"the run stopped while saving; the earlier checkpoints are intact")
+  assert logs == [said]
+  assert checkpoint.remove_unfinished(tmp_path, logs.append) == [] and len(logs) == 1
+
+
 _KILLED_IN_SAVE = """
-import os, sys
+import os, shutil, signal, sys
 from orbax.checkpoint._src.path import atomicity
 from mqes_jax.config import TrainConfig
 from mqes_jax.runner import train_run
 
-finalize = atomicity.AtomicRenameTemporaryPath.finalize
+point, tmp = sys.argv[3], "9" + atomicity.TMP_DIR_SUFFIX
+kill = lambda: os.kill(os.getpid(), signal.SIGKILL)
+Path = atomicity.AtomicRenameTemporaryPath
+create, finalize, rmtree = Path.create, Path.finalize, shutil.rmtree
 
-async def killed_at_epoch_6(self):  # the data of epoch 6 is written; its rename never happens
-  if self.get_final().name == "6":
-    os._exit(9)
+async def created(self):  # epoch 9's folder is made; none of its arrays is written
+  made = await create(self)
+  if point == "folder created" and self.get().name == tmp:
+    kill()
+  return made
+
+async def finalized(self):
+  if point == "arrays written" and self.get().name.startswith("state") and self.get().parent.name == tmp:
+    kill()  # the state's arrays are written, not yet renamed into place
+  if point == "before the rename" and self.get_final().name == "9":
+    kill()  # every item is in place; the checkpoint's rename never happens
   return await finalize(self)
 
-atomicity.AtomicRenameTemporaryPath.finalize = killed_at_epoch_6
+def removed(path, *args, **kwargs):  # epoch 9 is in place; the oldest (3) is half deleted
+  if point == "oldest half deleted" and os.path.basename(path) == "3":
+    rmtree(os.path.join(path, "state"))
+    kill()
+  return rmtree(path, *args, **kwargs)
+
+Path.create, Path.finalize, shutil.rmtree = created, finalized, removed
 train_run(TrainConfig.from_dict(__import__("json").loads(sys.argv[1])), sys.argv[2], progress=False,
-          max_chunks=2, checkpoint_every_s=0)
+          checkpoint_every_s=0)
 """
 
 
+def _scramble(run: Path, epoch: int) -> None:
+  """Overwrites the checkpoint's array files with random bytes of the same sizes."""
+  rng = np.random.default_rng(epoch)
+  for f in (run / "checkpoints" / str(epoch) / "state" / "ocdbt.process_0" / "d").iterdir():
+    f.write_bytes(rng.integers(0, 256, f.stat().st_size, dtype=np.uint8).tobytes())
+
+
 @pytest.mark.slow
-def test_a_write_killed_midway_leaves_the_previous_checkpoint_and_its_temporary_is_removed(
-    uninterrupted, tmp_path, subprocess_env):
-  argv = [sys.executable, "-c", _KILLED_IN_SAVE, json.dumps(CFG.to_dict()), str(tmp_path)]
-  done = subprocess.run(argv, capture_output=True, text=True, timeout=600, check=False,
-                        env=subprocess_env(devices=4))  # as this process: the same programs
-  assert done.returncode == 9, done.stderr[-3000:]
+@pytest.mark.parametrize("point", ["folder created", "arrays written", "before the rename",
+                                   "oldest half deleted"])
+def test_a_killed_write_and_a_damaged_checkpoint_resume_in_a_few_lines(point, uninterrupted,
+                                                                       tmp_path, subprocess_env):
+  env = subprocess_env(devices=4)  # as this process: the same programs, the same results
+  argv = [sys.executable, "-c", _KILLED_IN_SAVE, json.dumps(CFG.to_dict()), str(tmp_path), point]
+  killed = subprocess.run(argv, capture_output=True, text=True, timeout=600, check=False, env=env)
+  assert killed.returncode == -signal.SIGKILL, killed.stderr[-3000:]
   left = sorted(p.name for p in (tmp_path / "checkpoints").iterdir())
-  assert left[0] == "3" and len(left) == 2 and left[1].startswith("6.orbax-checkpoint-tmp"), left
-  logs = []
-  train_run(CFG, tmp_path, progress=False, log=logs.append)
-  assert f"resuming {tmp_path} from epoch 3" in logs
-  assert not any(".orbax-checkpoint-tmp" in p.name for p in (tmp_path / "checkpoints").iterdir())
+  unfinished = f"9{checkpoint.UNFINISHED_MARK}"
+  assert left == (["3", "6", "9"] if point == "oldest half deleted" else ["3", "6", unfinished])
+  newest = 9 if point == "oldest half deleted" else 6
+  _scramble(tmp_path, newest)
+
+  done = _mqes("train", *CFG_FLAGS, "--out", str(tmp_path), "--no-progress", env=env)
+  assert done.returncode == 0, done.stderr[-3000:]
+  lines = [l for l in (done.stderr + done.stdout).splitlines() if not l.startswith("epochs ")]
+  assert len(lines) <= 10 and "Traceback" not in done.stderr, lines  # besides the progress lines
+  damaged = [l for l in lines if "cannot be read" in l]
+  assert len(damaged) == 1 and damaged[0].startswith(f"checkpoint {tmp_path / 'checkpoints'}/"
+                                                     f"{newest} cannot be read (")
+  assert damaged[0].endswith(f"trying the previous one (epoch {newest - 3}); details in "
+                             f"{tmp_path / checkpoint.RECOVERY_LOG}")
+  assert f"resuming {tmp_path} from epoch {newest - 3}" in lines
+  assert any(l.startswith("removed 1 unfinished checkpoint write") for l in lines) == (
+      unfinished in left)
+  assert "Traceback" in (tmp_path / checkpoint.RECOVERY_LOG).read_text()  # the details
+  with open(tmp_path / "metrics.csv") as f:
+    epochs = [(int(r["seed"]), int(r["epoch"])) for r in csv.DictReader(f)]
+  assert sorted(epochs) == sorted(set(epochs)) == [(s, e) for s in range(4) for e in range(1, 10)]
   assert (tmp_path / "metrics.csv").read_text() == (uninterrupted / "metrics.csv").read_text()
+  assert not any(checkpoint.UNFINISHED_MARK in p.name for p in (tmp_path / "checkpoints").iterdir())
 
 
 # ------------------------------------------------------------------------------------------------
@@ -514,6 +582,93 @@ def test_non_finite_transitions_are_counted_and_not_stored():
   assert np.isfinite(np.asarray(states.buffer.data.obs)).all()
 
 
+def _member_states(cfg, grid=None):
+  from mqes_jax.runner import member_inputs
+  from mqes_jax.train import make_trainer
+
+  trainer = make_trainer(cfg)
+  return trainer, jax.jit(jax.vmap(trainer.init))(*member_inputs(cfg, grid_members(cfg, grid)))
+
+
+def test_q_growing_past_the_reward_scale_bound_is_counted_while_finite():
+  # Member 1's critic outputs about 1e8 where the rewards seen bound any return to a few hundred.
+  cfg = dataclasses.replace(CFG, seeds=2, warmup_steps=100)
+  trainer, states = _member_states(cfg)
+  critic = jax.tree_util.tree_map_with_path(
+      lambda path, a: a.at[1].add(1e7) if "bias" in jax.tree_util.keystr(path) else a,
+      states.critic_params)
+  states = states.replace(critic_params=critic, target_critic_params=critic)
+  run = jax.jit(lambda s, e: trainer.run_epochs(s, e, batched=True))
+  states, metrics = run(states, jnp.arange(2, dtype=jnp.int32))  # a warm-up epoch, a learning one
+  learning = {k: np.asarray(v)[1] for k, v in metrics.items()}
+  np.testing.assert_array_equal(learning["q_over_bound_updates"], [0, cfg.steps_per_epoch])
+  np.testing.assert_array_equal(learning["nonfinite_updates"], [0, 0])  # finite all along
+  assert abs(learning["q_mean"][1]) > 1e6 > learning["q_bound"][1] > 0
+  np.testing.assert_array_equal(metrics["q_over_bound_updates"][:, 0], [0, 0])
+  assert np.isnan(metrics["q_bound"][0]).all()  # no gradient step in warm-up
+  # the bound's reward scale is the largest |reward| stored
+  for m in range(2):
+    size = int(states.buffer.size[m])
+    assert size == 2 * cfg.steps_per_epoch
+    stored = np.abs(np.asarray(states.buffer.data.reward[m, :size]))
+    assert float(states.max_abs_reward[m]) == stored.max() > 0
+
+
+def test_a_checkpoint_without_the_divergence_fields_restores_them_as_zeros(tmp_path, monkeypatch):
+  # written before SeedState had max_abs_reward and learning_stopped: it resumes
+  _, states = _member_states(CFG)
+  states = states.replace(max_abs_reward=states.max_abs_reward + 2.5,
+                          learning_stopped=~states.learning_stopped)
+  older = lambda tree: {k: v for k, v in full(tree).items()
+                        if k not in (".max_abs_reward", ".learning_stopped")}
+  full = checkpoint.keys_to_data
+  monkeypatch.setattr(checkpoint, "keys_to_data", older)
+  checkpoint.save(tmp_path, 3, states)
+  monkeypatch.setattr(checkpoint, "keys_to_data", full)
+  restored, epoch = checkpoint.restore_newest_readable(tmp_path, states, log=pytest.fail)
+  assert epoch == 3
+  np.testing.assert_array_equal(restored.max_abs_reward, np.zeros(CFG.seeds))
+  np.testing.assert_array_equal(restored.learning_stopped, np.zeros(CFG.seeds, bool))
+  jax.tree.map(np.testing.assert_array_equal, older(restored), older(states))  # all the rest
+
+
+@pytest.mark.slow
+def test_stopping_diverged_members_leaves_the_others_bit_identical(tmp_path):
+  cfg = dataclasses.replace(CFG, seeds=2)
+  grid = [{"learning_rate": 3e-4}, {"learning_rate": 1e6}]  # members 0, 1 learn; 2, 3 diverge
+  off = train_run(cfg, tmp_path / "off", progress=False, grid=grid)
+  on = train_run(dataclasses.replace(cfg, stop_diverged=True), tmp_path / "on", progress=False,
+                 grid=grid)
+  healthy = lambda rows: [r for r in rows if r["learning_rate"] == 3e-4]
+  assert healthy(off.rows) == [{k: v for k, v in r.items() if k != "skipped_updates"}
+                               for r in healthy(on.rows)]
+  assert all(r["skipped_updates"] == 0 for r in healthy(on.rows))
+  states = lambda result: jax.tree.map(lambda a: np.asarray(a)[:2], result.states.replace(
+      key=jax.random.key_data(result.states.key)))
+  jax.tree.map(np.testing.assert_array_equal, states(off), states(on))
+
+  diverged = {(d["seed"], d["learning_rate"]): d for d in on.summary["diverged"]}
+  assert set(diverged) == {(0, 1e6), (1, 1e6)}
+  assert [d["seed"] for d in off.summary["diverged"]] == [0, 1]
+  learning_steps = (cfg.num_epochs - cfg.warmup_epochs) * cfg.steps_per_epoch
+  for m, (seed, lr) in [(2, (0, 1e6)), (3, (1, 1e6))]:
+    entry, rows = diverged[(seed, lr)], [r for r in on.rows if r["seed"] == seed
+                                         and r["learning_rate"] == lr]
+    stop = entry["learning_stopped_epoch"]
+    assert stop == entry["epoch"]  # learning stopped at the first gradient step that diverged
+    skipped = [r["skipped_updates"] for r in rows]
+    assert all(n == 0 for n in skipped[:stop - 1]) and skipped[stop - 1] > 0
+    assert all(n == cfg.steps_per_epoch for n in skipped[stop:])  # every later one
+    assert int(on.states.grad_steps[m]) == learning_steps - sum(skipped)  # none applied since
+    assert bool(on.states.learning_stopped[m])
+    for leaf in jax.tree.leaves((on.states.actor_params, on.states.critic_params)):
+      assert np.isfinite(np.asarray(leaf)[m]).all()  # the parameters it had, not the diverged ones
+    assert int(off.states.grad_steps[m]) == learning_steps
+  saved = json.loads((tmp_path / "on" / "summary.json").read_text())["diverged"]
+  assert [d["learning_stopped_epoch"] for d in saved] == [d["learning_stopped_epoch"]
+                                                         for d in on.summary["diverged"]]
+
+
 @pytest.mark.slow
 def test_diverged_run_is_warned_listed_and_reported(tmp_path, subprocess_env):
   out = tmp_path / "run"
@@ -524,9 +679,9 @@ def test_diverged_run_is_warned_listed_and_reported(tmp_path, subprocess_env):
     rows = list(csv.DictReader(f))
   first = {}
   for r in rows:
-    if int(r["nonfinite_updates"]) or int(r["nonfinite_transitions"]):
+    if any(int(r[k]) for k in rp.DIVERGENCE_COLUMNS):
       first.setdefault(int(r["seed"]), int(r["epoch"]))
-  assert first, "a learning rate of 1e6 should make the losses non-finite"
+  assert first, "a learning rate of 1e6 should make the Q-values grow past the bound"
   warnings = [l for l in done.stderr.splitlines() if l.startswith("warning: seed")]
   for seed, epoch in first.items():  # one line per member, naming its seed and first epoch
     start = f"warning: seed {seed} diverged at epoch {epoch}: "
@@ -581,6 +736,6 @@ def test_a_sweep_folder_in_use_is_refused(tmp_path):
 
 
 def test_the_report_reads_the_columns_the_loop_writes():
-  from mqes_jax.train import NONFINITE_COUNTS
+  from mqes_jax.train import DIVERGENCE_COUNTS
 
-  assert rp.DIVERGENCE_COLUMNS == NONFINITE_COUNTS  # spelled twice: the report imports no JAX
+  assert rp.DIVERGENCE_COLUMNS == DIVERGENCE_COUNTS  # spelled twice: the report imports no JAX

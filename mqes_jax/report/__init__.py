@@ -20,7 +20,8 @@ whose seeds have not all reached the configured budget, or that has fewer seeds 
 is marked incomplete everywhere it appears.
 
 Diverged seeds (``DIVERGED_RULE``): a seed whose metrics.csv rows count a non-finite loss, Q-value
-or transition (the runner's ``nonfinite_*`` columns) is left out of its cell's mean, std, IQM,
+or transition, or a |Q| past the reward-scale bound (the runner's ``nonfinite_*`` and
+``q_over_bound_updates`` columns) is left out of its cell's mean, std, IQM,
 orderings and learning curve, and listed, with the first epoch it diverged, wherever the cell
 appears: marked in results.md (and its "Diverged seeds" section), a ``diverged`` column of
 scores.csv, ``diverged_seeds`` in cells.csv and the cell's status. Its evaluations after the

@@ -18,9 +18,10 @@ from mqes_jax import paper_results
 from mqes_jax.field_names import PHYSICS_FIELDS
 
 IGNORED_CONFIG_FIELDS = frozenset({"seed", "seeds", "epochs_per_chunk", "overlap_evaluation", "out",
-                                   "out_dir"})
+                                   "out_dir", "q_bound_factor", "stop_diverged"})
 """Config fields that never distinguish cells: runs differing only in these are merged (seeds
-pooled)."""
+pooled). The divergence settings change only which seeds are flagged diverged (each by its own
+metrics.csv) and what a diverged one does after, never a seed that is kept."""
 
 
 PROTOCOL_FIELDS = {"num_envs": 1}
@@ -30,12 +31,14 @@ TASK_FIELDS = PHYSICS_FIELDS + tuple(PROTOCOL_FIELDS)
 
 ALGO_ORDER = ("sac", "dsac", "oac", "doac", "mqes_g", "mqes_q")
 
-DIVERGENCE_COLUMNS = ("nonfinite_updates", "nonfinite_transitions")
-"""metrics.csv columns counting an epoch's non-finite gradient steps and transitions (the runner's
-``NONFINITE_COUNTS``, spelled here so that the report imports no JAX)."""
+DIVERGENCE_COLUMNS = ("nonfinite_updates", "nonfinite_transitions", "q_over_bound_updates")
+"""metrics.csv columns counting an epoch's non-finite gradient steps and transitions, and its
+gradient steps whose |Q| passed the reward-scale bound (the runner's ``DIVERGENCE_COUNTS``,
+spelled here so that the report imports no JAX)."""
 
-DIVERGED_RULE = ("diverged seeds (a non-finite loss, Q-value or transition in metrics.csv) are "
-                 "left out of mean, std, IQM, orderings and curves, and listed")
+DIVERGED_RULE = ("diverged seeds (a non-finite loss, Q-value or transition, or a |Q| past the "
+                 "reward-scale bound, in metrics.csv) are left out of mean, std, IQM, orderings "
+                 "and curves, and listed")
 
 @dataclasses.dataclass
 class SeedData:
