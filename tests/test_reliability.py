@@ -31,7 +31,7 @@ from mqes_jax.envs import task_names, task_spec
 from mqes_jax.errors import UserError
 from mqes_jax.exploration import ExplorationSettings
 from mqes_jax.ranges import field_ranges
-from mqes_jax.runner import RunResult, grid_members, train_run
+from mqes_jax.runner import RunResult, grid_members, rows_to_csv, train_run
 
 # As tests/test_sweep.py's CFG, so that the two files share compiled programs in the cache.
 CFG = TrainConfig(task="point_mass", algo="sac", steps=900, warmup_steps=200, hidden_sizes=(16, 16),
@@ -640,8 +640,8 @@ def test_stopping_diverged_members_leaves_the_others_bit_identical(tmp_path):
   on = train_run(dataclasses.replace(cfg, stop_diverged=True), tmp_path / "on", progress=False,
                  grid=grid)
   healthy = lambda rows: [r for r in rows if r["learning_rate"] == 3e-4]
-  assert healthy(off.rows) == [{k: v for k, v in r.items() if k != "skipped_updates"}
-                               for r in healthy(on.rows)]
+  assert rows_to_csv(healthy(off.rows)) == rows_to_csv(  # floats written exactly, NaN empty
+      [{k: v for k, v in r.items() if k != "skipped_updates"} for r in healthy(on.rows)])
   assert all(r["skipped_updates"] == 0 for r in healthy(on.rows))
   states = lambda result: jax.tree.map(lambda a: np.asarray(a)[:2], result.states.replace(
       key=jax.random.key_data(result.states.key)))
