@@ -206,7 +206,10 @@ def remove_unfinished(run_dir, log: Callable[[str], None] = print) -> list[Path]
   with _logs_to(_log_path(run_dir)):
     for p in unfinished:
       _LOG.warning("removing %s: a checkpoint write that did not finish", p)
-      shutil.rmtree(p) if p.is_dir() else p.unlink()
+      if p.is_dir():
+        shutil.rmtree(p)
+      else:
+        p.unlink()
   epochs = ", ".join(p.name.split(UNFINISHED_MARK)[0] for p in unfinished)
   log(f"removed {len(unfinished)} unfinished checkpoint write(s) in {folder} (epoch {epochs}): "
       f"the run stopped while saving; the earlier checkpoints are intact")
@@ -260,16 +263,15 @@ def restore_newest_readable(run_dir, like_states, log: Callable[[str], None] = p
     raise FileNotFoundError(f"no checkpoint under {run_dir}/checkpoints")
   details, reasons = _log_path(run_dir), []
   for i, epoch in enumerate(epochs):
-    path = Path(run_dir) / "checkpoints" / str(epoch)
-    try:
-      with _logs_to(details):
-        try:
-          states, _ = restore_states(run_dir, like_states, epoch)
-        except Exception as e:
-          _LOG.error("checkpoint %s cannot be read", path, exc_info=e)
-          raise
-    except Exception as e:  # noqa: BLE001
-      why = one_line(_root_cause(e))
+    path, failure = Path(run_dir) / "checkpoints" / str(epoch), None
+    with _logs_to(details):
+      try:
+        states, _ = restore_states(run_dir, like_states, epoch)
+      except Exception as e:  # noqa: BLE001 -- whatever fails to read makes this checkpoint unusable
+        _LOG.error("checkpoint %s cannot be read", path, exc_info=e)
+        failure = e
+    if failure is not None:
+      why = one_line(_root_cause(failure))
       reasons.append(f"epoch {epoch}: {why}")
       if i + 1 < len(epochs):
         log(f"checkpoint {path} cannot be read ({why}); trying the previous one (epoch "

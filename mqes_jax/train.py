@@ -424,7 +424,7 @@ def q_bound(loop: Loop, state: SeedState, alpha):
   """|Q| past which a member counts as diverged: ``q_bound_factor`` times the largest discounted
   return that the rewards stored so far allow, (max |r| + alpha |A|) / (1 - gamma). alpha |A| is
   the scale of the soft return's entropy bonus -alpha log pi: the temperature holds the policy's
-  entropy near the target -|A|, and below |A| log 2 (the uniform policy's) it cannot rise."""
+  entropy near the target -|A|, and it cannot rise above |A| log 2 (the uniform policy's)."""
   bonus = alpha * abs(loop.target_entropy)
   return loop.config.q_bound_factor * (state.max_abs_reward + bonus) / (1 - state.learning.gamma)
 
@@ -454,7 +454,7 @@ def _checked_step(loop: Loop, before: SeedState, after: SeedState, metrics: dict
 
 def _learn_steps(loop: Loop, state: SeedState, learn, k_update):
   """One gradient step per environment step just taken, one after another, if ``learn`` (an
-  unbatched bool: a real branch); NaN metrics otherwise."""
+  unbatched bool: a real branch); NaN metrics (and flags False) otherwise."""
   config, num_envs = loop.config, loop.num_envs
 
   def learn_step(state, k_update):
@@ -504,11 +504,12 @@ def env_step(loop: Loop, state: SeedState, learn, fresh, evaluation_in=None):
   add = replay_buffer.add if num_envs == 1 else replay_buffer.add_batch
   # a transition with a NaN or inf is counted, not stored
   finite = replay_buffer.all_finite(transition, batched=num_envs > 1)
-  max_abs_reward = jnp.maximum(state.max_abs_reward, jnp.max(jnp.where(finite, jnp.abs(transition.reward), 0)))
+  stored_rewards = jnp.where(finite, jnp.abs(transition.reward), 0)  # those added to the buffer
+  max_abs_reward = jnp.maximum(state.max_abs_reward, jnp.max(stored_rewards))
   state = state.replace(env=env, key=key, env_steps=state.env_steps + num_envs,
                         buffer=add(state.buffer, transition, finite), max_abs_reward=max_abs_reward)
   state, update_metrics = _learn_steps(loop, state, learn, k_update)
-  count = lambda flag: jnp.sum(learn & update_metrics.pop(flag), dtype=jnp.int32)
+  count = lambda flag: jnp.sum(update_metrics.pop(flag), dtype=jnp.int32)  # False in warm-up
   counts = dict(nonfinite_updates=count("nonfinite_update"),
                 q_over_bound_updates=count("q_over_bound_update"),
                 **({"skipped_updates": count("skipped_update")} if loop.config.stop_diverged else {}))

@@ -273,11 +273,13 @@ def test_user_errors_are_one_line_with_exit_code_2(tmp_path, subprocess_env):
       (["sweep", str(grid_toml), "--out", str(tmp_path / "s")],
        f"{grid_toml}: cell point_mass/mqes_g: grid point"),
       (["report", str(tmp_path / "nothing_here")], "no run"),
+      (["train", "--checkpoint-every", "-1", "--out", str(tmp_path / "r3")],
+       "--checkpoint-every must be a number of seconds >= 0, got -1.0"),
   ]
   for argv, expected in cases:
     line = _one_line_error(_mqes(*argv, env=env), argv[0])
     assert expected in line, (argv, line)
-  assert not (tmp_path / "r1").exists() and not (tmp_path / "r2").exists()  # refused first
+  assert not any((tmp_path / r).exists() for r in ("r1", "r2", "r3"))  # refused first
 
 
 def test_internal_errors_keep_their_traceback(monkeypatch):
