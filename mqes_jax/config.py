@@ -179,6 +179,10 @@ class TrainConfig:
   """Thresholds of the sparse tasks: "paper" (Table 2's values, on the same per-step quantity) or "calibrated" (the paper's rule re-run on our tasks, envs/sparse_thresholds.json). None: the task's own, paper for gym_sparse_* and calibrated for Brax's sparse tasks."""
   epochs_per_chunk: Annotated[int, integer(1)] = 10
   """Epochs per compiled host call (metrics are written after each); rounded down to a divisor of the epoch count."""
+  q_bound_factor: Annotated[float, positive()] = 100.0
+  """A member counts as diverged at a gradient step whose |q_mean| passes this many times the largest discounted return its rewards so far allow, (max |r| + alpha |A|) / (1 - gamma): max |r| over the transitions it has stored, alpha |A| the scale of the entropy bonus. metrics.csv's q_bound is the bound, q_over_bound_updates counts such steps."""
+  stop_diverged: Annotated[bool, BOOLEAN] = False
+  """Stop a diverged member's learning: from the gradient step at which its loss or Q-value is not finite, or its |Q| passes q_bound, its gradient steps are not applied; it goes on acting and being evaluated with the parameters it had. metrics.csv's skipped_updates and summary.json's learning_stopped_epoch record when. The other members' results are the same either way."""
   learning: LearningHyperparams = LearningHyperparams()
   """Traced learning hyperparameters."""
   exploration: ExplorationSettings = ExplorationSettings()
