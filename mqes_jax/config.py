@@ -168,7 +168,7 @@ class TrainConfig:
   physics: Annotated[str | None, one_of(*PHYSICS_BACKENDS, optional=True)] = None
   """Physics backend that steps the task's MuJoCo model: `mujoco` (MuJoCo C in float64 on the host's cores, called from inside the compiled loop; equals Gymnasium's own environment) or `mjx` (MuJoCo XLA, float32, on the device). None: the task's default, mujoco for the gym_* tasks and mjx for Brax's (which run on mjx only). `mqes-jax tasks` lists each task's backends."""
   physics_threads: Annotated[int | None, integer(1, optional=True)] = None
-  """Host threads of the mujoco backend's thread pool. None: all cores."""
+  """Host threads of each device's thread pool on the mujoco backend: a run's members shard over the devices, and each device's shard steps its simulations in a host call of its own, on a pool of its own, at the same time as the others. None: the host's cores divided evenly among this host's devices of the run (cores // devices, at least 1; all cores on one device)."""
   gym_model: Annotated[str, one_of("v5", "v4")] = "v5"
   """Model XML of the gym_* tasks: v5 (Gymnasium's current one) or v4 (the model the paper's v2 tasks used, where v5 changed it: Walker2d's foot friction, Pusher's object density)."""
   epochs_per_chunk: Annotated[int, integer(1)] = 10

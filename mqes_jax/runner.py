@@ -28,7 +28,7 @@ from mqes_jax.acting import params_spec
 from mqes_jax.atomic_files import atomic_write_text, remove_stale_temporaries
 from mqes_jax.config import TrainConfig
 from mqes_jax.envs import task_backend
-from mqes_jax.errors import UserError
+from mqes_jax.envs.physics import threads_per_shard
 from mqes_jax.members import (  # grid_members, member_inputs: also imported from here
     behaviour_algos,
     grid_members,
@@ -69,12 +69,15 @@ def seed_keys(config: TrainConfig) -> jax.Array:
   return jnp.stack([jax.random.key(config.seed + i) for i in range(config.seeds)])
 
 
-def make_chunk_fn(trainer: Trainer, chunk_epochs: int, mesh: jax.sharding.Mesh | None = None):
+def make_chunk_fn(trainer: Trainer, chunk_epochs: int, mesh: jax.sharding.Mesh | None = None,
+                  per_device: bool = False):
   """``chunk(states, first_epoch) -> (states, metrics[chunk_epochs, seeds])``, jitted, states donated.
 
   With ``mesh``, the outputs keep the seed axis sharded over it, zero-size leaves included (MJX
   states have some, e.g. a model without actuator activations): left to XLA, those come back
   replicated and the next chunk, compiled for seed-sharded inputs, refuses them.
+  ``per_device``: each device runs the program on its own members (``over_devices``), as a host
+  physics call (the mujoco backend) needs.
   """
 
   def chunk(states, first_epoch):
@@ -83,8 +86,23 @@ def make_chunk_fn(trainer: Trainer, chunk_epochs: int, mesh: jax.sharding.Mesh |
 
   if mesh is None:
     return jax.jit(chunk, donate_argnums=0)
-  metrics_sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(None, "seeds"))
+  by_epoch = jax.sharding.PartitionSpec(None, "seeds")
+  if per_device:
+    chunk = over_devices(chunk, mesh, (SEEDS, jax.sharding.PartitionSpec()), (SEEDS, by_epoch))
+  metrics_sharding = jax.sharding.NamedSharding(mesh, by_epoch)
   return jax.jit(chunk, donate_argnums=0, out_shardings=(seed_sharding(mesh), metrics_sharding))
+
+
+def over_devices(fn, mesh: jax.sharding.Mesh, in_specs, out_specs):
+  """``fn`` run by every device of ``mesh`` on its own shard of the members (``shard_map``).
+
+  A host callback in an automatically sharded program runs once, on the first device, with every
+  member's data gathered there; under ``shard_map`` each device makes its own call with its own
+  members, the devices at the same time, and under jax.distributed each process makes its own
+  devices' calls on its own host. Members never meet in the program, so nothing else changes.
+  ``check_vma`` is off: the program holds no collective for it to check, and it would ask code that
+  knows nothing of devices (the cotangent basis of a vjp) to mark its constants device-varying."""
+  return jax.shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_vma=False)
 
 
 def metrics_rows(metrics: dict[str, np.ndarray], members: Sequence[dict], first_epoch: int) -> list[dict]:
@@ -178,24 +196,18 @@ def seed_mesh(num_seeds: int, devices=None, log=print):
   return jax.sharding.Mesh(np.array(devices[:n]), ("seeds",))
 
 
-def host_physics_devices(config: TrainConfig, devices=None, log=print):
-  """The devices a run may shard over: with the mujoco backend, one. Its one host call per loop
-  iteration steps every member's simulations on the host's cores, so more devices would only
-  split that call; across processes it cannot run at all (refused before compiling)."""
-  if task_backend(config.task, config.physics) != "mujoco":
-    return devices
-  if jax.process_count() > 1:
-    raise UserError("physics=mujoco steps the simulations on one host, so it cannot run under jax.distributed "
-                     f"({jax.process_count()} processes); use physics=mjx")
-  devices = list(jax.local_devices() if devices is None else devices)
-  if len(devices) > 1:
-    log(f"note: physics=mujoco steps every member on the host; using 1 of {len(devices)} devices")
-  return devices[:1]
+def local_shards(mesh: jax.sharding.Mesh) -> int:
+  """The devices of ``mesh`` that this process drives (all of them without jax.distributed)."""
+  return sum(d.process_index == jax.process_index() for d in mesh.devices.flat)
+
+
+SEEDS = jax.sharding.PartitionSpec("seeds")
+"""A leading (member) axis split across the mesh; nothing else split."""
 
 
 def seed_sharding(mesh) -> jax.sharding.NamedSharding:
   """Every leaf's leading (member) axis split across the mesh; nothing else is split."""
-  return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seeds"))
+  return jax.sharding.NamedSharding(mesh, SEEDS)
 
 
 def to_host(tree):
@@ -356,16 +368,28 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
                      rows=_read_rows(out / "metrics.csv", config.num_epochs), skipped=True,
                      epoch=config.num_epochs, epochs_run=0)
 
-  trainer = make_trainer(config, behaviour_algos=behaviour_algos(grid), member_tasks=member_tasks(grid))
   n = len(members)
+  t_start = time.perf_counter()
+  mesh = seed_mesh(n, devices, log)
+  # the mujoco backend's physics is a host call: each device makes its own, on its own threads
+  host_physics = task_backend(config.task, config.physics) == "mujoco"
+  program_config = config
+  if host_physics:
+    threads = threads_per_shard(config.physics_threads, local_shards(mesh))
+    program_config = dataclasses.replace(config, physics_threads=threads)
+    log(f"physics=mujoco: each of {local_shards(mesh)} local device(s) steps its members' "
+        f"simulations on {threads} host thread(s)")
+  trainer = make_trainer(program_config, behaviour_algos=behaviour_algos(grid),
+                         member_tasks=member_tasks(grid))
   item_bytes = replay_buffer.bytes_per_item(trainer.transition_spec)
   log(f"replay buffer: {n} members (seeds x grid) x {config.capacity:,} transitions x {item_bytes} B = "
       f"{n * config.capacity * item_bytes / 2**20:,.1f} MiB")
 
-  t_start = time.perf_counter()
-  mesh = seed_mesh(n, host_physics_devices(config, devices, log), log)
   # States are created already sharded: on several hosts each process holds only its own seeds.
-  init = jax.jit(jax.vmap(trainer.init), out_shardings=seed_sharding(mesh))
+  init = jax.vmap(trainer.init)
+  if host_physics:
+    init = over_devices(init, mesh, SEEDS, SEEDS)
+  init = jax.jit(init, out_shardings=seed_sharding(mesh))
   inputs = member_inputs(config, members)
   first_epoch, rows = 0, []
   if checkpoint.latest_epoch(out):
@@ -384,7 +408,7 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
     atomic_write_text(out / run_folder.PARAMS_SPEC, json.dumps(spec, indent=2) + "\n")
 
   chunk_epochs = config.chunk_epochs
-  chunk = make_chunk_fn(trainer, chunk_epochs, mesh)
+  chunk = make_chunk_fn(trainer, chunk_epochs, mesh, per_device=host_physics)
   compiled = chunk.lower(states, jnp.int32(0)).compile()
   compile_s = time.perf_counter() - t_start
   log(f"compiled in {compile_s:.1f}s; {config.num_epochs} epochs in chunks of {chunk_epochs} "

@@ -2,7 +2,6 @@
 
 import csv
 import dataclasses
-import os
 import signal
 import subprocess
 import sys
@@ -60,40 +59,15 @@ def test_sharded_over_four_devices_equals_one_device(uninterrupted, tmp_path):
 
 
 @pytest.mark.slow
-def test_two_processes_with_disagreeing_clocks_train_as_one_program(uninterrupted, tmp_path, subprocess_env):
+def test_two_processes_with_disagreeing_clocks_train_as_one_program(uninterrupted, tmp_path, two_processes):
   # The multi-host path (jax.distributed) as two processes of 2 simulated devices each. A process
   # that stopped or checkpointed on its own clock while the other ran a chunk would leave both
   # waiting in mismatched collectives; process 0 decides for both, and the result is the
   # one-process run on 4 devices, bit for bit. Each process also builds an MJX task: its model must
   # be on the process's own devices (the worker asserts it).
   import json
-  import socket
 
-  with socket.socket() as s:
-    s.bind(("127.0.0.1", 0))
-    port = str(s.getsockname()[1])
-  env = subprocess_env(devices=2)
-  worker = os.path.join(os.path.dirname(__file__), "two_process_worker.py")
-  cmd = lambda pid: [sys.executable, worker, str(pid), port, json.dumps(CFG.to_dict()), str(tmp_path)]
-  logs = [tmp_path / f"process{pid}.log" for pid in (0, 1)]
-  with open(logs[0], "w") as log0, open(logs[1], "w") as log1:
-    procs = [subprocess.Popen(cmd(pid), env=env, stdout=log, stderr=subprocess.STDOUT)
-             for pid, log in enumerate((log0, log1))]
-    deadline = time.time() + 300
-    # One process failing leaves the other waiting in a collective: stop at the first failure.
-    while time.time() < deadline:
-      codes = [p.poll() for p in procs]
-      if any(codes) or None not in codes:
-        break
-      time.sleep(0.5)
-    for p in procs:
-      p.kill()
-      p.wait()
-  outs = [log.read_text() for log in logs]
-  codes = [p.returncode for p in procs]
-  assert all(c == 0 and f"process {pid} done" in out for pid, (c, out) in enumerate(zip(codes, outs))), "\n".join(
-      f"process {pid}: exit {c}{' (killed: waiting, e.g. in a collective the other never entered)' if c == -9 else ''}"
-      f"\n{out[-2000:]}" for pid, (c, out) in enumerate(zip(codes, outs)))
+  two_processes(CFG, tmp_path, devices_per_process=2)
   assert (tmp_path / "metrics.csv").read_text() == (uninterrupted / "metrics.csv").read_text()
   from mqes_jax import checkpoint
 

@@ -14,11 +14,13 @@ Backends (``PHYSICS_BACKENDS``):
 
 * ``mjx``: MuJoCo XLA, float32, traced into the program like any JAX function.
 * ``mujoco``: MuJoCo C in float64 on the host's cores (``mujoco.batch``), called through
-  ``jax.pure_callback``; one call steps every simulation of the batch.
+  ``jax.pure_callback``; one call steps every simulation of the batch (of a device's shard of the
+  members, in a sharded run: each device makes its own call, on threads of its own).
 """
 
 from __future__ import annotations
 
+import os
 from typing import Any, NamedTuple
 
 import jax
@@ -59,12 +61,22 @@ class PhysicsOptions(NamedTuple):
   ls_iterations: int | None = None
   """Solver line-search iterations (None: the model's own)."""
   threads: int | None = None
-  """Host threads of the ``mujoco`` backend (None: all cores)."""
+  """Host threads of each ``mujoco.batch.Batch`` of the ``mujoco`` backend (None: all cores; a
+  sharded run passes ``threads_per_shard``'s)."""
 
 
 def check_backend(backend: str) -> None:
   if backend not in PHYSICS_BACKENDS:
     raise ValueError(f"unknown physics backend {backend!r}; valid: {', '.join(PHYSICS_BACKENDS)}")
+
+
+def threads_per_shard(threads: int | None, local_shards: int) -> int:
+  """Host threads that step each of a host's ``local_shards`` shards of the members on the
+  ``mujoco`` backend: ``threads`` as given, or (None) the host's cores divided evenly among the
+  shards, at least one each."""
+  if threads is not None:
+    return threads
+  return max(1, (os.cpu_count() or 1) // max(1, local_shards))
 
 
 def make_physics(model, readouts: tuple[str, ...], frame_skip: int, options: PhysicsOptions) -> Any:

@@ -9,7 +9,10 @@ fields the task reads. Everything is a pure function of its inputs, so checkpoin
 Gymnasium's own environment's.
 
 Under ``vmap`` the callback receives the whole batch (``vmap_method="broadcast_all"``): one host
-call per loop iteration steps every member's environments.
+call per loop iteration steps every member's environments. A run sharded over devices runs its
+program per device (``runner.over_devices``), so each device calls with its own members, at the
+same time as the others, each call on a ``Batch`` (and threads) of its own; under jax.distributed
+each process steps its own members on its own host.
 
 Gymnasium calls ``mj_rnePostConstraint`` after every ``mj_step`` (Ant and the Humanoids read
 ``cfrc_ext``). ``Batch.step`` does not, and computing it from a sensor would use the kinematics of
@@ -25,6 +28,7 @@ A simulation that MuJoCo flags as unstable (bad qpos, qvel or qacc, or an error)
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import os
 import threading
 
@@ -47,33 +51,57 @@ def _split64(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
   return hi, (x - hi.astype(np.float64)).astype(np.float32)
 
 
+class _Slot:
+  """One ``mujoco.batch.Batch`` with what its calls reuse: an MjData per simulation for
+  ``mj_rnePostConstraint``, and the threads that run that pass."""
+
+  def __init__(self, batch):
+    self.batch = batch
+    self.datas: list = []
+    self.pool = None
+
+
 class _HostBatches:
-  """The host side: one ``mujoco.batch.Batch`` per batch size and kind (reset or step), made on
-  first use and kept, so that its thread pool persists between calls."""
+  """The host side: ``mujoco.batch.Batch``es per batch size and kind (reset or step), made on
+  first use and kept, so that their thread pools persist between calls.
+
+  A Batch must not be called from two threads at once, and the devices of a sharded run call at
+  once (one call per device's shard of the members), so each call takes an idle Batch of its size
+  and gives it back after: as many are made as calls run at the same time. Any Batch gives the
+  same result, since a call loads every row it steps."""
 
   def __init__(self, model, readouts, frame_skip, threads):
     self.model = model
     self.readouts = readouts
     self.frame_skip = frame_skip
-    self.threads = threads or 0
+    self.threads = threads or os.cpu_count() or 1
     self.post_constraint = [n for n in readouts if n in POST_CONSTRAINT_FIELDS]
     self.shapes = field_shapes(model, readouts)
-    self._batches: dict = {}
-    self._datas: list = []
-    self._pool = None
-    self._lock = threading.Lock()  # a Batch must not be called from two threads at once
+    self._idle: dict = {}
+    self._lock = threading.Lock()  # guards the idle lists only; the Batches run unlocked
 
-  def _batch(self, n: int, persistent: bool):
+  @contextlib.contextmanager
+  def _slot(self, n: int, persistent: bool):
     key = (n, persistent)
-    if key not in self._batches:
-      # no more threads than simulations: idle threads only add synchronisation
-      nthread = min(self.threads or os.cpu_count() or 1, n)
-      batch = mujoco.batch.Batch(self.model, nsim=n, nthread=nthread, persistent=persistent)
-      for name in self.readouts:  # a derived field is copied out only by calls after it is bound
-        if name not in self.post_constraint:
-          batch.bind(name)
-      self._batches[key] = batch
-    return self._batches[key]
+    with self._lock:
+      idle = self._idle.setdefault(key, [])
+      slot = idle.pop() if idle else None
+    if slot is None:
+      slot = self._new_slot(n, persistent)
+    try:
+      yield slot
+    finally:
+      with self._lock:
+        self._idle[key].append(slot)
+
+  def _new_slot(self, n: int, persistent: bool) -> _Slot:
+    # no more threads than simulations: idle threads only add synchronisation
+    batch = mujoco.batch.Batch(self.model, nsim=n, nthread=min(self.threads, n),
+                               persistent=persistent)
+    for name in self.readouts:  # a derived field is copied out only by calls after it is bound
+      if name not in self.post_constraint:
+        batch.bind(name)
+    return _Slot(batch)
 
   def _read(self, batch, n, post):
     his, los = [], []
@@ -92,8 +120,8 @@ class _HostBatches:
     qpos_offset = np.asarray(qpos_offset, np.float64).reshape(-1, self.model.nq)
     qvel_offset = np.asarray(qvel_offset, np.float64).reshape(-1, self.model.nv)
     n = qpos_offset.shape[0]
-    with self._lock:
-      batch = self._batch(n, persistent=False)
+    with self._slot(n, persistent=False) as slot:
+      batch = slot.batch
       batch.reset(stage=mujoco.mjtStage.mjSTAGE_NONE)
       batch.bind("qpos")[:] = self.model.qpos0 + qpos_offset
       batch.bind("qvel")[:] = qvel_offset  # Gymnasium's init_qvel is zero
@@ -109,8 +137,8 @@ class _HostBatches:
     rows = np.ascontiguousarray(words.reshape(-1, words.shape[-1])).view(np.float64)
     ctrl = np.asarray(ctrl, np.float64).reshape(-1, self.model.nu)
     n = rows.shape[0]
-    with self._lock:
-      batch = self._batch(n, persistent=bool(self.post_constraint))
+    with self._slot(n, persistent=bool(self.post_constraint)) as slot:
+      batch = slot.batch
       batch.state[:] = rows
       batch.bind("ctrl")[:] = ctrl
       warnings_before = batch.warning[:, _INSTABILITY_WARNINGS, 1].copy()
@@ -120,21 +148,22 @@ class _HostBatches:
       except mujoco.batch.SimulationError as e:
         unstable[np.asarray(e.ids, int)] = True
       unstable |= np.any(batch.warning[:, _INSTABILITY_WARNINGS, 1] > warnings_before, axis=1)
-      post = self._post_constraint(batch, n) if self.post_constraint else None
+      post = self._post_constraint(slot, n) if self.post_constraint else None
       rows = np.array(batch.state)
       hi, lo = self._read(batch, n, post)
     words = rows.view(np.uint32)
     return (words.reshape(lead + words.shape[1:]), hi.reshape(lead + hi.shape[1:]),
             lo.reshape(lead + lo.shape[1:]), unstable.reshape(lead).astype(np.float32))
 
-  def _post_constraint(self, batch, n):
-    while len(self._datas) < n:
-      self._datas.append(mujoco.MjData(self.model))
+  def _post_constraint(self, slot, n):
+    batch = slot.batch
+    while len(slot.datas) < n:
+      slot.datas.append(mujoco.MjData(self.model))
     out = {name: np.empty((n,) + self.shapes[name]) for name in self.post_constraint}
 
     def run(ids):
       for i in ids:
-        data = batch.get_data(i, self._datas[i])
+        data = batch.get_data(i, slot.datas[i])
         mujoco.mj_rnePostConstraint(self.model, data)
         for name in self.post_constraint:
           out[name][i] = getattr(data, name)
@@ -142,9 +171,9 @@ class _HostBatches:
     # small batches stay serial; larger ones are split over the batch's threads
     workers = min(batch.nthread, n // 8)
     if workers > 1:
-      if self._pool is None:  # as many workers as any batch has threads
-        self._pool = concurrent.futures.ThreadPoolExecutor(self.threads or os.cpu_count() or 1)
-      list(self._pool.map(run, np.array_split(np.arange(n), workers)))
+      if slot.pool is None:
+        slot.pool = concurrent.futures.ThreadPoolExecutor(batch.nthread)
+      list(slot.pool.map(run, np.array_split(np.arange(n), workers)))
     else:
       run(range(n))
     return out
