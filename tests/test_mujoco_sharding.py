@@ -111,8 +111,12 @@ def test_a_killed_sharded_run_resumes_to_the_unbroken_ones_results(two_devices, 
   cmd = [sys.executable, "-c", script, json.dumps(CFG.to_dict()), str(tmp_path)]
   proc = subprocess.Popen(cmd, env=subprocess_env(devices=2), stdout=subprocess.DEVNULL,
                           stderr=subprocess.PIPE)
+  # a finished checkpoint's folder is its epoch (orbax writes under a temporary name, then
+  # renames); watched on disk, since a CheckpointManager opened here would clean up that name
+  saved = lambda: (tmp_path / "checkpoints").is_dir() and any(
+      p.name.isdigit() for p in (tmp_path / "checkpoints").iterdir())
   deadline = time.time() + 300
-  while time.time() < deadline and proc.poll() is None and not checkpoint.latest_epoch(tmp_path):
+  while time.time() < deadline and proc.poll() is None and not saved():
     time.sleep(0.05)
   assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
   proc.send_signal(signal.SIGKILL)  # no chance to clean up; maybe inside a checkpoint's write
