@@ -17,7 +17,7 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -356,6 +356,38 @@ def _chunk_line(config: TrainConfig, epoch: int, chunk_s: float) -> str:
           + (f" (of {config.num_envs} environments each)" if config.num_envs > 1 else ""))
 
 
+class MemberProgram(NamedTuple):
+  """A run's program over its members, sharded over ``mesh``, not yet compiled."""
+
+  trainer: Trainer
+  mesh: jax.sharding.Mesh
+  init: Any
+  """``init(*member_inputs) -> states``, jitted; the states are created sharded (on several hosts
+  each process holds only its own members')."""
+  chunk: Any
+  """``make_chunk_fn``'s chunk of ``config.chunk_epochs`` epochs."""
+
+
+def member_program(config: TrainConfig, grid, num_members: int, devices=None, log=print) -> MemberProgram:
+  """The program of ``num_members`` members of ``config`` (and ``grid``), sharded over ``devices``
+  (default: all). On the mujoco backend each device runs it on its own members (``over_devices``),
+  each device's host physics on ``threads_per_shard`` threads."""
+  mesh = seed_mesh(num_members, devices, log)
+  host_physics = task_backend(config.task, config.physics) == "mujoco"
+  if host_physics:
+    threads = threads_per_shard(config.physics_threads, local_shards(mesh))
+    config = dataclasses.replace(config, physics_threads=threads)
+    log(f"physics=mujoco: each of {local_shards(mesh)} local device(s) steps its members' "
+        f"simulations on {threads} host thread(s)")
+  trainer = make_trainer(config, behaviour_algos=behaviour_algos(grid), member_tasks=member_tasks(grid))
+  init = jax.vmap(trainer.init)
+  if host_physics:
+    init = over_devices(init, mesh, SEEDS, SEEDS)
+  init = jax.jit(init, out_shardings=seed_sharding(mesh))
+  chunk = make_chunk_fn(trainer, config.chunk_epochs, mesh, per_device=host_physics)
+  return MemberProgram(trainer=trainer, mesh=mesh, init=init, chunk=chunk)
+
+
 def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, progress: bool, log,
                      checkpoint_every_s, devices, max_chunks, stop_at) -> RunResult:
   """``train_run`` in a folder that is this run's alone: empty, or holding this very run."""
@@ -370,26 +402,12 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
 
   n = len(members)
   t_start = time.perf_counter()
-  mesh = seed_mesh(n, devices, log)
-  # the mujoco backend's physics is a host call: each device makes its own, on its own threads
-  host_physics = task_backend(config.task, config.physics) == "mujoco"
-  program_config = config
-  if host_physics:
-    threads = threads_per_shard(config.physics_threads, local_shards(mesh))
-    program_config = dataclasses.replace(config, physics_threads=threads)
-    log(f"physics=mujoco: each of {local_shards(mesh)} local device(s) steps its members' "
-        f"simulations on {threads} host thread(s)")
-  trainer = make_trainer(program_config, behaviour_algos=behaviour_algos(grid),
-                         member_tasks=member_tasks(grid))
+  program = member_program(config, grid, n, devices, log)
+  trainer, mesh, init = program.trainer, program.mesh, program.init
   item_bytes = replay_buffer.bytes_per_item(trainer.transition_spec)
   log(f"replay buffer: {n} members (seeds x grid) x {config.capacity:,} transitions x {item_bytes} B = "
       f"{n * config.capacity * item_bytes / 2**20:,.1f} MiB")
 
-  # States are created already sharded: on several hosts each process holds only its own seeds.
-  init = jax.vmap(trainer.init)
-  if host_physics:
-    init = over_devices(init, mesh, SEEDS, SEEDS)
-  init = jax.jit(init, out_shardings=seed_sharding(mesh))
   inputs = member_inputs(config, members)
   first_epoch, rows = 0, []
   if checkpoint.latest_epoch(out):
@@ -408,7 +426,7 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
     atomic_write_text(out / run_folder.PARAMS_SPEC, json.dumps(spec, indent=2) + "\n")
 
   chunk_epochs = config.chunk_epochs
-  chunk = make_chunk_fn(trainer, chunk_epochs, mesh, per_device=host_physics)
+  chunk = program.chunk
   compiled = chunk.lower(states, jnp.int32(0)).compile()
   compile_s = time.perf_counter() - t_start
   log(f"compiled in {compile_s:.1f}s; {config.num_epochs} epochs in chunks of {chunk_epochs} "
