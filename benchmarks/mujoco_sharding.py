@@ -3,8 +3,8 @@ r"""The mujoco backend's members on 1 device against the same members sharded ov
     python -m benchmarks.mujoco_sharding --task gym_hopper --members 4,16 --devices 1,2 \
         --repeats 3 --out DIR
 
-Each (devices, members) point runs in a process of its own, with that many devices (on a CPU,
-simulated: ``--xla_force_host_platform_device_count``), through the runner's own program
+Each (devices, members) point runs in a process of its own, on that many devices (a GPU host's
+first ones; on a CPU, as many simulated ones: ``--xla_force_host_platform_device_count``), through the runner's own program
 (``runner.member_program``: members sharded over the devices, each device's host physics on
 ``threads_per_shard`` threads), without evaluations. Each chunk is one epoch; env steps/s are the members' environment
 steps of a chunk over its time, the median of the warm-up chunks (acting and physics only) and of
@@ -37,7 +37,8 @@ def _child(args) -> dict:
                        steps=args.epochs * 100, warmup_steps=args.warmup_epochs * 100,
                        hidden_sizes=tuple(args.hidden_sizes), batch_size=args.batch_size,
                        epochs_per_chunk=1, eval_every=args.epochs + 1)  # no evaluation
-  program = member_program(config, None, args.members, jax.devices(), log=lambda _: None)
+  devices = jax.devices()[:int(args.devices)]  # a GPU host's first N; a CPU's simulated N
+  program = member_program(config, None, args.members, devices, log=lambda _: None)
   states = program.init(*member_inputs(config, grid_members(config)))
   compiled = program.chunk.lower(states, jax.numpy.int32(0)).compile()
   chunks = []
@@ -105,7 +106,7 @@ def main(argv=None):
       env = dict(os.environ)
       env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devices}").strip()
       cmd = [sys.executable, "-m", "benchmarks.mujoco_sharding", "--child", "--task", args.task,
-             "--algo", args.algo, "--members", str(members), "--epochs", str(args.epochs),
+             "--devices", str(devices), "--algo", args.algo, "--members", str(members), "--epochs", str(args.epochs),
              "--warmup-epochs", str(args.warmup_epochs), "--batch-size", str(args.batch_size),
              "--hidden-sizes", *map(str, args.hidden_sizes)]
       out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
@@ -114,18 +115,20 @@ def main(argv=None):
       points.append(point)
       print(f"members {members} devices {devices}: warm-up {_rate(steps_per_s(point, True))}, "
             f"learning {_rate(steps_per_s(point, False))} env steps/s", flush=True)
-  record = {"command": "python -m benchmarks.mujoco_sharding " + " ".join(sys.argv[1:] if argv is None else argv),
-            "machine": machine(), "settings": {k: v for k, v in vars(args).items() if k != "child"},
-            "points": points}
-  table = _table(points)
-  print(table)
-  if args.out:
-    from mqes_jax.atomic_files import atomic_write_text
+      if args.out:  # rewritten after every point, so a stopped run keeps what it measured
+        _write(Path(args.out), args, argv, points)
+  print(_table(points))
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "sharding.json", json.dumps(record, indent=2) + "\n")
-    atomic_write_text(out / "sharding.md", f"`{record['command']}`, {record['machine']['date']}\n\n{table}\n")
+
+def _write(out: Path, args, argv, points: list[dict]) -> None:
+  from mqes_jax.atomic_files import atomic_write_text
+
+  command = "python -m benchmarks.mujoco_sharding " + " ".join(sys.argv[1:] if argv is None else argv)
+  record = {"command": command, "machine": machine(),
+            "settings": {k: v for k, v in vars(args).items() if k != "child"}, "points": points}
+  out.mkdir(parents=True, exist_ok=True)
+  atomic_write_text(out / "sharding.json", json.dumps(record, indent=2) + "\n")
+  atomic_write_text(out / "sharding.md", f"`{command}`, {record['machine']['date']}\n\n{_table(points)}\n")
 
 
 if __name__ == "__main__":
