@@ -380,11 +380,13 @@ def member_program(config: TrainConfig, grid, num_members: int, devices=None, lo
     log(f"physics=mujoco: each of {local_shards(mesh)} local device(s) steps its members' "
         f"simulations on {threads} host thread(s)")
   trainer = make_trainer(config, behaviour_algos=behaviour_algos(grid), member_tasks=member_tasks(grid))
+  # on one device there is nothing to split: the program stays the plain one, bit for bit
+  per_device = host_physics and mesh.devices.size > 1
   init = jax.vmap(trainer.init)
-  if host_physics:
+  if per_device:
     init = over_devices(init, mesh, SEEDS, SEEDS)
   init = jax.jit(init, out_shardings=seed_sharding(mesh))
-  chunk = make_chunk_fn(trainer, config.chunk_epochs, mesh, per_device=host_physics)
+  chunk = make_chunk_fn(trainer, config.chunk_epochs, mesh, per_device=per_device)
   return MemberProgram(trainer=trainer, mesh=mesh, init=init, chunk=chunk)
 
 
