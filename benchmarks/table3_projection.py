@@ -39,10 +39,10 @@ import jax.numpy as jnp
 
 from mqes_jax import replay_buffer
 from mqes_jax.atomic_files import atomic_write_text
-from mqes_jax.members import behaviour_algos, grid_members, member_inputs, member_tasks
-from mqes_jax.runner import host_physics_devices, make_chunk_fn, seed_mesh, seed_sharding, to_host
+from mqes_jax.members import grid_members, member_inputs
+from mqes_jax.runner import member_program, to_host
 from mqes_jax.sweep import load_sweep, parse_settings
-from mqes_jax.train import evaluation_due, make_trainer
+from mqes_jax.train import evaluation_due
 
 DEFAULT_SWEEP = "experiments/table3_gym.toml"
 
@@ -98,12 +98,10 @@ def measure_program(cell, epochs_per_chunk: int, gradient_steps: bool = False, l
   members = grid_members(config, grid)
   n = len(members)
   t0 = time.perf_counter()
-  trainer = make_trainer(config, behaviour_algos=behaviour_algos(grid), member_tasks=member_tasks(grid))
-  mesh = seed_mesh(n, host_physics_devices(config, None, log), log)
-  init = jax.jit(jax.vmap(trainer.init), out_shardings=seed_sharding(mesh))
-  states = init(*member_inputs(config, members))
-  chunk = make_chunk_fn(trainer, config.chunk_epochs, mesh)
-  compiled = chunk.lower(states, jnp.int32(0)).compile()
+  program = member_program(config, grid, n, log=log)  # as the sweep builds it
+  trainer = program.trainer
+  states = program.init(*member_inputs(config, members))
+  compiled = program.chunk.lower(states, jnp.int32(0)).compile()
   compile_s = time.perf_counter() - t0
   host = _host(trainer)
   iterations = config.chunk_epochs * config.iterations_per_epoch

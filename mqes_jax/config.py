@@ -172,7 +172,7 @@ class TrainConfig:
   physics: Annotated[str | None, one_of(*PHYSICS_BACKENDS, optional=True)] = None
   """Physics backend that steps the task's MuJoCo model: `mujoco` (MuJoCo C in float64 on the host's cores, called from inside the compiled loop; equals Gymnasium's own environment) or `mjx` (MuJoCo XLA, float32, on the device). None: the task's default, mujoco for the gym_* tasks and mjx for Brax's (which run on mjx only). `mqes-jax tasks` lists each task's backends."""
   physics_threads: Annotated[int | None, integer(1, optional=True)] = None
-  """Host threads of the mujoco backend's thread pool. None: all cores."""
+  """Host threads of each device's thread pool on the mujoco backend: a run's members shard over the devices, and each device's shard steps its simulations in a host call of its own, on a pool of its own, at the same time as the others. None: the host's cores divided evenly among this host's devices of the run (cores // devices, at least 1; all cores on one device)."""
   gym_version: Annotated[str, one_of(*GYM_VERSIONS)] = "v5"
   """Definition of the gym_* tasks: "v5", Gymnasium's current environments (equal to gymnasium.make("<Task>-v5")), or "v2", gym's v2 environments that the paper ran, as far as Gymnasium's files allow: the alive bonus on every step (the terminal one too), contact forces read as zero in observations and costs (mujoco-py 2.x left cfrc_ext zero; no post-constraint pass), Pusher's distances before the step, and v2's Walker2d and Pusher models. Observations keep v5's sizes (the entries v5 dropped were always zero). docs/gym_tasks.md lists the differences."""
   sparse_thresholds: Annotated[str | None, one_of(*SPARSE_THRESHOLDS, optional=True)] = None
