@@ -82,24 +82,32 @@ def _flops(compiled) -> float | None:
   return float(ca["flops"]) if ca and "flops" in ca else None
 
 
+def cpu_model() -> str:
+  try:
+    return next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                if line.startswith("model name"))
+  except (OSError, StopIteration):
+    return platform.processor() or "unknown"
+
+
+def versions(modules: tuple[str, ...]) -> dict:
+  """Python's version and each module's (None where it does not import)."""
+  out = {"python": platform.python_version()}
+  for mod in modules:
+    try:
+      out[mod] = __import__(mod).__version__
+    except Exception:  # noqa: BLE001
+      out[mod] = None
+  return out
+
+
 def machine() -> dict:
   import jax
 
-  cpu = platform.processor() or "unknown"
-  try:
-    cpu = next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-               if line.startswith("model name"))
-  except (OSError, StopIteration):
-    pass
-  versions = {"python": platform.python_version()}
-  for mod in ("jax", "jaxlib", "brax", "mujoco", "flax", "optax"):
-    try:
-      versions[mod] = __import__(mod).__version__
-    except Exception:  # noqa: BLE001
-      versions[mod] = None
+  library_versions = versions(("jax", "jaxlib", "brax", "mujoco", "flax", "optax"))
   dev = jax.devices()[0]
-  return {"cpu_model": cpu, "cpu_cores": len(os.sched_getaffinity(0)), "platform": dev.platform,
-          "device_kind": dev.device_kind, "device_count": jax.device_count(), "versions": versions,
+  return {"cpu_model": cpu_model(), "cpu_cores": len(os.sched_getaffinity(0)), "platform": dev.platform,
+          "device_kind": dev.device_kind, "device_count": jax.device_count(), "versions": library_versions,
           "xla_flags": os.environ.get("XLA_FLAGS", ""),
           "compilation_cache": jax.config.jax_compilation_cache_dir, "load_average": os.getloadavg()}
 
@@ -185,7 +193,8 @@ def _config(o, algo: str, seeds: int = 1, capacity: int | None = None):
       task=o.task, algo=algo, seeds=seeds, steps=100_000_000, steps_per_epoch=100, episode_length=100,
       warmup_steps=100 * o.warmup_epochs, batch_size=256, hidden_sizes=(256, 256),
       buffer_capacity=capacity or o.capacity, eval_every=1_000_000_000, epochs_per_chunk=o.chunk_epochs,
-      physics_iterations=o.physics_iterations, physics_ls_iterations=o.physics_ls_iterations).validate()
+      physics_iterations=o.physics_iterations, physics_ls_iterations=o.physics_ls_iterations,
+      physics_threads=getattr(o, "physics_threads", None)).validate()
 
 
 def _full_buffer(buffer, key):

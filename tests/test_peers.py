@@ -1,0 +1,53 @@
+"""benchmarks/peers.py's arithmetic and settings (the peers themselves are not needed)."""
+
+import numpy as np
+import pytest
+
+from benchmarks import peers
+from mqes_jax.config import TrainConfig
+
+
+def _row(trainer, task, seeds, sps):
+  return {"trainer": trainer, "task": task, "seeds": seeds, "env_steps_per_s": sps}
+
+
+def test_speed_ratios_per_seed_and_in_aggregate():
+  rows = [_row("ours", "gym_hopper", 1, 120.0), _row("ours", "gym_hopper", 16, 320.0),
+          _row("sbx", "gym_hopper", 1, 80.0), _row("sb3", "gym_hopper", 1, 40.0)]
+  r = peers.speed_ratios(rows)
+  assert r["ratio_vs_sbx_1_seed"] == {"gym_hopper": pytest.approx(1.5)}
+  assert r["ratio_vs_sb3_1_seed"] == {"gym_hopper": pytest.approx(3.0)}
+  assert r["ratio_vs_sbx_16_seeds"]["gym_hopper"] == {
+      "seeds": 16, "aggregate": pytest.approx(4.0), "per_seed": pytest.approx(0.25)}
+  assert r["ratio_vs_sb3_16_seeds"]["gym_hopper"]["aggregate"] == pytest.approx(8.0)
+
+
+def test_final_score_is_the_mean_of_each_seeds_last_evaluations():
+  steps = list(range(1000, 31_000, 1000))
+  curves = {"sbx": {0: (steps, [0.0] * 20 + [10.0] * 10), 1: (steps, [5.0] * 20 + [30.0] * 10)}}
+  s = peers.final_scores(curves)["sbx"]
+  assert s["per_seed"] == {0: 10.0, 1: 30.0}
+  assert s["final_score"] == pytest.approx(20.0)
+  # two seeds resampled: the bootstrap means can only be 10, 20 or 30
+  assert s["ci95"] == [pytest.approx(10.0), pytest.approx(30.0)]
+  assert s["steps"] == 30_000 and s["evaluations_per_seed"] == 30
+
+
+def test_read_curves_round_trips_the_learning_csv(tmp_path):
+  (tmp_path / "learning").mkdir()
+  rows = [{"trainer": "sb3", "seed": 3, "env_steps": s, "eval_return": float(s) / 7, "wall_s": 0.5}
+          for s in (2000, 1000)]
+  (tmp_path / "learning" / "sb3-seed3.csv").write_text(peers.learning_csv(rows))
+  steps, returns = peers.read_curves(tmp_path)["sb3"][3]
+  assert steps == [1000, 2000]
+  np.testing.assert_allclose(returns, [1000 / 7, 2000 / 7])
+
+
+def test_peer_settings_are_ours():
+  c = TrainConfig()
+  s = peers.peer_settings(steps=50_000, warmup=10_000)
+  assert (s["learning_rate"], s["gamma"], s["tau"]) == (c.learning.learning_rate, c.learning.gamma,
+                                                         c.learning.tau)
+  assert s["batch_size"] == c.batch_size and s["policy_kwargs"]["net_arch"] == list(c.hidden_sizes)
+  assert (s["train_freq"], s["gradient_steps"], s["learning_starts"]) == (1, 1, 10_000)
+  assert peers.paper_warmup_steps() == 10_000  # Table 1
