@@ -398,6 +398,15 @@ def read_curves(folder: Path) -> dict[str, dict[int, tuple[list[int], list[float
   return curves
 
 
+def complete_curves(curves: dict) -> tuple[dict, dict[str, list[int]]]:
+  """The seeds whose curve reaches the longest curve's last step, and the others (runs cut short or
+  still running), by trainer."""
+  end = max(st[-1] for seeds in curves.values() for st, _ in seeds.values())
+  kept = {t: {s: c for s, c in seeds.items() if c[0][-1] == end} for t, seeds in curves.items()}
+  cut = {t: sorted(s for s, c in seeds.items() if c[0][-1] != end) for t, seeds in curves.items()}
+  return {t: seeds for t, seeds in kept.items() if seeds}, {t: s for t, s in cut.items() if s}
+
+
 def final_scores(curves: dict, last: int = FINAL_EVALUATIONS) -> dict:
   """Per trainer: each seed's mean of its last ``last`` evaluations, their mean over seeds and its
   95% percentile-bootstrap interval (seeds resampled with replacement)."""
@@ -436,7 +445,7 @@ def plot_curves(curves: dict, scores: dict, path: Path, task: str) -> None:
     bands = np.asarray([bootstrap_ci([table[:, j]], statistic=np.mean, reps=1000)[1:] for j in range(n)])
     s = scores[trainer]
     ax.plot(steps, table.mean(axis=0), label=f"{labels[trainer]}: {s['final_score']:.0f} "
-            f"[{s['ci95'][0]:.0f}, {s['ci95'][1]:.0f}], {len(seeds)} seeds")
+            f"[{s['ci95'][0]:.0f}, {s['ci95'][1]:.0f}], {len(seeds)} seed(s)")
     ax.fill_between(steps, bands[:, 0], bands[:, 1], alpha=0.2)
   ax.set_xlabel("env steps")
   ax.set_ylabel("eval return (10 deterministic episodes, 100 steps)")
@@ -458,6 +467,7 @@ def run_report(ns) -> int:
     print(f"peers report: error: no learning curves in {folder / 'learning'}", file=sys.stderr)
     return 2
   speed = json.loads((folder / "speed.json").read_text()) if (folder / "speed.json").exists() else {}
+  curves, incomplete = complete_curves(curves)
   scores = final_scores(curves)
   result = {k: speed.get(k) for k in ("ratio_vs_sbx_1_seed", "ratio_vs_sbx_16_seeds",
                                       "ratio_vs_sb3_1_seed", "ratio_vs_sb3_16_seeds")}
@@ -465,12 +475,15 @@ def run_report(ns) -> int:
              "final_score": scores, "final_score_rule":
              f"mean over seeds of each seed's mean of its last {FINAL_EVALUATIONS} evaluations; "
              "95% percentile bootstrap over seeds (2000 resamples)",
+             "incomplete_seeds_left_out": incomplete,
              "not_matched": NOT_MATCHED}
   atomic_write_text(folder / "peers.json", json.dumps(result, indent=1) + "\n")
   plot_curves(curves, scores, folder / "learning.png", ns.task)
   for trainer, s in scores.items():
     print(f"{trainer}: {s['final_score']:.1f} [{s['ci95'][0]:.1f}, {s['ci95'][1]:.1f}] "
-          f"({len(s['per_seed'])} seeds, {s['steps']} steps)")
+          f"({len(s['per_seed'])} seed(s), {s['steps']} steps)")
+  for trainer, seeds in incomplete.items():
+    print(f"{trainer}: left out, short of the longest curve: seed(s) {seeds}")
   return 0
 
 

@@ -51,3 +51,11 @@ def test_peer_settings_are_ours():
   assert s["batch_size"] == c.batch_size and s["policy_kwargs"]["net_arch"] == list(c.hidden_sizes)
   assert (s["train_freq"], s["gradient_steps"], s["learning_starts"]) == (1, 1, 10_000)
   assert peers.paper_warmup_steps() == 10_000  # Table 1
+
+
+def test_seeds_short_of_the_longest_curve_are_left_out():
+  curves = {"ours": {0: ([1000, 2000], [1.0, 2.0])},
+            "sbx": {0: ([1000, 2000], [3.0, 4.0]), 1: ([1000], [5.0])}}
+  kept, cut = peers.complete_curves(curves)
+  assert set(kept["sbx"]) == {0} and set(kept["ours"]) == {0}
+  assert cut == {"sbx": [1]}
