@@ -117,7 +117,8 @@ def _good_values(r):
 
 # Fields bound by rules between fields (multiples, the physics' task): drawn together when valid.
 COUPLED = {"task", "algo", "steps", "steps_per_epoch", "num_envs", "episode_length", "warmup_steps",
-           "overlap_evaluation", "physics_iterations", "physics_ls_iterations", "physics"}
+           "overlap_evaluation", "physics_iterations", "physics_ls_iterations", "physics",
+           "gym_version"}
 
 
 @st.composite
@@ -133,7 +134,9 @@ def _coupled_valid(draw):
           "warmup_steps": draw(st.one_of(st.none(), st.integers(0, steps))),
           "overlap_evaluation": overlap,
           "episode_length": draw(st.integers(1, steps_per_epoch // num_envs if overlap else 1000)),
-          "physics_iterations": None, "physics_ls_iterations": None}
+          "physics_iterations": None, "physics_ls_iterations": None,
+          # gym's v2 definition exists for the gym_* tasks only
+          "gym_version": draw(st.sampled_from(["v5", "v2"] if task.startswith("gym_") else ["v5"]))}
 
 
 @st.composite
