@@ -21,7 +21,7 @@ mkdir -p "$OUT/proj"
   | tee -a "$OUT/proj/card.txt"
 groups=()
 [ -n "${2:-}" ] && groups=(--algo-groups "$2")
-project() {  # out_dir task_sets... (then the extra arguments, after --)
+project() {  # OUT_DIR, then the benchmark's arguments
   local out=$1; shift
   timeout --signal=TERM "${LIMIT_S:-560}" python3 -m benchmarks.table3_projection --out "$out" "${groups[@]}" "$@"
 }

@@ -177,6 +177,14 @@ def measure_program(cell, epochs_per_chunk: int, gradient_steps: bool = False, l
   return row
 
 
+def write_projection(out: Path, rows: list[dict], meta: dict) -> dict:
+  """Merges ``rows`` and ``meta`` into ``out/projection.json`` (atomically); returns its content."""
+  out.mkdir(parents=True, exist_ok=True)
+  data = merge_rows(out / "projection.json", rows, meta)
+  atomic_write_text(out / "projection.json", json.dumps(data, indent=2) + "\n")
+  return data
+
+
 def merge_rows(path: Path, rows: list[dict], meta: dict) -> dict:
   """``path``'s projection with ``rows`` in place of those of the same programs."""
   data = json.loads(path.read_text()) if path.exists() else {"programs": []}
@@ -217,9 +225,7 @@ def main(argv=None) -> int:
     for path in ns.merge:
       other = json.loads(Path(path).read_text())
       meta = {k: v for k, v in other.items() if k not in ("programs", "total_device_minutes", "longest_program_minutes")}
-      out.mkdir(parents=True, exist_ok=True)
-      atomic_write_text(out / "projection.json",
-                        json.dumps(merge_rows(out / "projection.json", other["programs"], meta), indent=2) + "\n")
+      write_projection(out, other["programs"], meta)
     print(json.dumps({k: v for k, v in json.loads((out / "projection.json").read_text()).items() if k != "programs"}))
     return 0
   groups = [g.split(",") for g in ns.algo_groups.split()] if ns.algo_groups else [None]
@@ -235,14 +241,11 @@ def main(argv=None) -> int:
           row["program"] += f" [{ns.label}]"
         row["settings"] = ns.set
         rows.append(row)
-        out.mkdir(parents=True, exist_ok=True)
         meta = {"card": card_name(), "device_kind": jax.devices()[0].device_kind,
                 "host_cores": os.cpu_count(), "date": today.isoformat(), "jax": jax.__version__,
                 "python": platform.python_version(), "sweep": ns.sweep,
                 "command": "python -m benchmarks.table3_projection " + " ".join(sys.argv[1:] if argv is None else argv)}
-        atomic_write_text(out / "projection.json",
-                          json.dumps(merge_rows(out / "projection.json", rows, meta), indent=2) + "\n")
-  data = json.loads((out / "projection.json").read_text())
+        data = write_projection(out, rows, meta)  # after each program: a cut call keeps the rest
   print(json.dumps({k: v for k, v in data.items() if k != "programs"}))
   return 0 if all(math.isfinite(r["projected_minutes"]) for r in rows) else 1
 

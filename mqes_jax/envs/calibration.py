@@ -1,8 +1,9 @@
 """``mqes-jax calibrate-sparse``: a sparse task's threshold by the paper's rule (Sec. 5.3, App. E).
 
 The threshold is the 99.9% quantile of the task's per-step quantity (see ``mqes_jax.envs.sparse``)
-under untrained behaviour. The record also gives the untrained reward rate, the fraction of those
-steps that a threshold rewards, at the computed, the paper's and the recorded threshold. Untrained behaviour here is exactly the training loop's warm-up: a
+under untrained behaviour; the record also gives the untrained reward rate (the fraction of those
+steps a threshold rewards) at the computed, the paper's and the recorded threshold. Untrained
+behaviour here is exactly the training loop's warm-up: a
 freshly initialised actor of the package (``make_networks(obs, act, (256, 256), 1)``) acting with
 ``tanh(mu + sigma * xi)``, on the base (dense) task with the same time limit and auto-reset as
 training (an episode that terminates early is followed by a fresh one within its 100-step slot).

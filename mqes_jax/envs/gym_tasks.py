@@ -129,12 +129,15 @@ def _walker_healthy(r, m):
   return (0.8 < z) & (z < 2.0) & (-1.0 < angle) & (angle < 1.0)
 
 
+def _alive_bonus(healthy, alive):
+  """v5's bonus is paid while healthy; v2 paid ``alive`` on every step, the terminal one too."""
+  return healthy.astype(jnp.float32) if alive is None else alive
+
+
 def _walker_reward(healthy, alive=None):
-  """v5's reward; with ``alive`` (v2), that bonus on every step, the terminal one included."""
   def reward(before, after, ctrl, m):
     x_velocity = _x_velocity(before, after, m)
-    bonus = healthy(after, m).astype(jnp.float32) if alive is None else alive
-    value = x_velocity + bonus - _ctrl_cost(1e-3, ctrl)
+    value = x_velocity + _alive_bonus(healthy(after, m), alive) - _ctrl_cost(1e-3, ctrl)
     return value, {"x_velocity": x_velocity, "x_position": after["qpos"][0]}
   return reward
 
@@ -170,8 +173,8 @@ def _ant_healthy(r, m):
 def _ant_reward(before, after, ctrl, m, alive=None):
   x_velocity = displacement(before, after, "xpos")[1, 0] / m.dt  # main_body = 1, the torso
   contact_cost = 5e-4 * jnp.sum(jnp.square(_ant_contact_forces(after, m)))
-  bonus = _ant_healthy(after, m).astype(jnp.float32) if alive is None else alive
-  value = x_velocity + bonus - _ctrl_cost(0.5, ctrl) - contact_cost
+  value = (x_velocity + _alive_bonus(_ant_healthy(after, m), alive) - _ctrl_cost(0.5, ctrl)
+           - contact_cost)
   return value, {"x_velocity": x_velocity, "x_position": after["qpos"][0]}
 
 
@@ -195,8 +198,8 @@ def _humanoid_reward(before, after, ctrl, m, alive=None):
   # mass_center's x: a mass-weighted mean of the bodies' centres, differenced body by body.
   mass = jnp.asarray(m.body_mass)
   x_velocity = jnp.sum(mass * displacement(before, after, "xipos")[:, 0]) / jnp.sum(mass) / m.dt
-  healthy = _humanoid_healthy(after, m).astype(jnp.float32) if alive is None else alive
-  value = (1.25 * x_velocity + 5.0 * healthy - _ctrl_cost(0.1, ctrl)
+  value = (1.25 * x_velocity + 5.0 * _alive_bonus(_humanoid_healthy(after, m), alive)
+           - _ctrl_cost(0.1, ctrl)
            - _quadratic_cost(5e-7, _contact_forces(after, m)))
   return value, {"x_velocity": x_velocity, "x_position": after["qpos"][0]}
 
