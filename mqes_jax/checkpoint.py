@@ -21,7 +21,12 @@ import contextlib
 import gc
 import logging
 import math
+import os
 import shutil
+import sys
+import threading
+import time
+import traceback
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -46,6 +51,8 @@ UNFINISHED_MARK = ocp.path.atomicity_types.TMP_DIR_SUFFIX
 _LIBRARY_LOGGERS = ("absl", "asyncio", "orbax", "tensorstore")
 """Loggers of the libraries under a checkpoint read (orbax logs through absl's)."""
 _LOG = logging.getLogger("mqes_jax.checkpoint")
+_LATE_ERRORS_FROM = ("asyncio", "orbax", "tensorstore")
+"""Packages whose frames mark an unraisable error as left over from a failed checkpoint read."""
 
 
 def _is_key(x) -> bool:
@@ -188,6 +195,58 @@ def _logs_to(path: Path):
     handler.close()
 
 
+class _LateReadErrors:
+  """Sends the errors of a failed read's leftover work to the run's recovery log, one line each.
+
+  When one array of a checkpoint fails to read, orbax closes its event loop while TensorStore
+  still reads the others. As each finishes, on TensorStore's threads, at any later moment, it
+  fails to hand back its result ("Event loop is closed": printed through ``sys.excepthook``), and
+  its unfinished coroutine raises when collected (``sys.unraisablehook``); Python prints each,
+  some with a TensorStore spec of ~60 lines, to stderr. Only these are diverted: any other error
+  goes to the hook that was there."""
+
+  def __init__(self):
+    self.path: Path | None = None
+    self._lock = threading.Lock()
+    self._hooks = None
+
+  def divert_to(self, path: Path) -> None:
+    self.path = path
+    if self._hooks is None:
+      self._hooks = sys.excepthook, sys.unraisablehook
+      sys.excepthook, sys.unraisablehook = self._excepthook, self._unraisablehook
+
+  def stop(self) -> None:
+    if self._hooks is not None:
+      sys.excepthook, sys.unraisablehook = self._hooks
+      self._hooks = None
+
+  def _excepthook(self, kind, value, tb) -> None:
+    frames = traceback.extract_tb(tb)
+    closed_loop = (kind is RuntimeError and str(value) == "Event loop is closed" and frames
+                   and f"{os.sep}asyncio{os.sep}" in frames[-1].filename)
+    if closed_loop:
+      self._write(kind, value)
+    else:
+      self._hooks[0](kind, value, tb)
+
+  def _unraisablehook(self, unraisable) -> None:
+    frames = traceback.extract_tb(unraisable.exc_traceback)
+    if any(f"{os.sep}{lib}{os.sep}" in f.filename for f in frames for lib in _LATE_ERRORS_FROM):
+      self._write(unraisable.exc_type, unraisable.exc_value)
+    else:
+      self._hooks[1](unraisable)
+
+  def _write(self, kind, value) -> None:
+    first = str(value).partition("\n")[0][:300]
+    with self._lock, open(self.path, "a", encoding="utf-8") as f:
+      f.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} left over from a failed read: "
+              f"{kind.__name__}: {first}\n")
+
+
+_LATE_READ_ERRORS = _LateReadErrors()
+
+
 def _log_path(run_dir) -> Path:
   """``RUN_DIR/recovery.log``; with several processes, one file each."""
   suffix = f".process_{jax.process_index()}" if jax.process_count() > 1 else ""
@@ -262,6 +321,7 @@ def restore_newest_readable(run_dir, like_states, log: Callable[[str], None] = p
   if not epochs:
     raise FileNotFoundError(f"no checkpoint under {run_dir}/checkpoints")
   details, reasons = _log_path(run_dir), []
+  _LATE_READ_ERRORS.divert_to(details)  # kept once a read has failed: its leftovers come late
   for i, epoch in enumerate(epochs):
     path, failure = Path(run_dir) / "checkpoints" / str(epoch), None
     with _logs_to(details):
@@ -277,6 +337,8 @@ def restore_newest_readable(run_dir, like_states, log: Callable[[str], None] = p
         log(f"checkpoint {path} cannot be read ({why}); trying the previous one (epoch "
             f"{epochs[i + 1]}); details in {details}")
       continue
+    if i == 0:
+      _LATE_READ_ERRORS.stop()
     for bad in epochs[:i]:
       _set_aside(run_dir, bad)
     return states, epoch

@@ -1,6 +1,7 @@
 """Trustworthy runs: settings range-checked before compiling, run folders owned, damaged or cut
 checkpoints survived, divergence detected and reported, and user errors told in one line."""
 
+import asyncio
 import contextlib
 import csv
 import dataclasses
@@ -13,6 +14,7 @@ import subprocess
 import sys
 import textwrap
 import time
+import types
 from pathlib import Path
 from unittest import mock
 
@@ -465,6 +467,40 @@ def test_leftover_temporaries_are_removed_in_one_line_and_orbax_logs_nothing(tmp
           f"the run stopped while saving; the earlier checkpoints are intact")
   assert logs == [said]
   assert checkpoint.remove_unfinished(tmp_path, logs.append) == [] and len(logs) == 1
+
+
+def _closed_loop_error() -> RuntimeError:
+  """What a TensorStore thread gets when it hands a read's result to orbax's closed event loop."""
+  loop = asyncio.new_event_loop()
+  loop.close()
+  try:
+    loop.call_soon_threadsafe(print)
+  except RuntimeError as e:
+    return e
+  raise AssertionError("a closed loop accepted a callback")
+
+
+def test_a_failed_reads_late_errors_go_to_the_log_and_every_other_error_where_it_went(tmp_path,
+                                                                                       monkeypatch):
+  seen = []
+  monkeypatch.setattr(sys, "excepthook", lambda *a: seen.append(("except", a[1])))
+  monkeypatch.setattr(sys, "unraisablehook", lambda u: seen.append(("unraisable", u.exc_value)))
+  late, other = _closed_loop_error(), ValueError("a bug of ours")
+  log = tmp_path / checkpoint.RECOVERY_LOG
+  diverter = checkpoint._LateReadErrors()
+  diverter.divert_to(log)
+  try:
+    for e in (late, other):
+      sys.excepthook(type(e), e, e.__traceback__)
+      sys.unraisablehook(types.SimpleNamespace(exc_type=type(e), exc_value=e, object=None,
+                                               exc_traceback=e.__traceback__, err_msg=None))
+  finally:
+    diverter.stop()
+  assert seen == [("except", other), ("unraisable", other)]  # ours reach the hooks that were there
+  lines = log.read_text().splitlines()
+  assert len(lines) == 2 and all(
+      l.endswith("left over from a failed read: RuntimeError: Event loop is closed") for l in lines)
+  assert sys.excepthook is not diverter._excepthook  # stop() put the hooks back
 
 
 _KILLED_IN_SAVE = """
