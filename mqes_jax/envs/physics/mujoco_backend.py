@@ -27,7 +27,6 @@ A simulation that MuJoCo flags as unstable (bad qpos, qvel or qacc, or an error)
 
 from __future__ import annotations
 
-import concurrent.futures
 import contextlib
 import os
 import threading
@@ -54,15 +53,14 @@ def _split64(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 class _Slot:
   """One ``mujoco.batch.Batch`` with what its calls reuse: live views of the fields they read and
-  write (bound once; a derived field is copied out only by calls after it is bound), an MjData per
-  simulation for ``mj_rnePostConstraint``, and the threads that run that pass."""
+  write (bound once; a derived field is copied out only by calls after it is bound), and an MjData
+  per simulation for ``mj_rnePostConstraint``."""
 
   def __init__(self, batch, names):
     self.batch = batch
     self.views = {name: batch.bind(name) for name in names}
     self.warning = batch.warning  # a live view; index it per call (fancy indexing copies)
     self.datas: list = []
-    self.pool = None
 
 
 class _HostBatches:
@@ -168,26 +166,19 @@ class _HostBatches:
             lo.reshape(lead + lo.shape[1:]), unstable.reshape(lead).astype(np.float32))
 
   def _post_constraint(self, slot, n):
+    """``mj_rnePostConstraint`` on each simulation's MjData, as Gymnasium calls it after
+    ``mj_step``. Serial: ``get_data``'s copy (~6 us, several times the call itself) holds the GIL,
+    so Python threads only contend for it (on 16 cores they made the pass about twice as slow as
+    one thread)."""
     batch = slot.batch
     while len(slot.datas) < n:
       slot.datas.append(mujoco.MjData(self.model))
     out = {name: np.empty((n,) + self.shapes[name]) for name in self.post_constraint}
-
-    def run(ids):
-      for i in ids:
-        data = batch.get_data(i, slot.datas[i])
-        mujoco.mj_rnePostConstraint(self.model, data)
-        for name in self.post_constraint:
-          out[name][i] = getattr(data, name)
-
-    # small batches stay serial; larger ones are split over the batch's threads
-    workers = min(batch.nthread, n // 8)
-    if workers > 1:
-      if slot.pool is None:
-        slot.pool = concurrent.futures.ThreadPoolExecutor(batch.nthread)
-      list(slot.pool.map(run, np.array_split(np.arange(n), workers)))
-    else:
-      run(range(n))
+    for i in range(n):
+      data = batch.get_data(i, slot.datas[i])
+      mujoco.mj_rnePostConstraint(self.model, data)
+      for name in self.post_constraint:
+        out[name][i] = getattr(data, name)
     return out
 
 
