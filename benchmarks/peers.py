@@ -127,8 +127,9 @@ def peer_settings(steps: int, warmup: int) -> dict:
           "policy_kwargs": {"net_arch": list(c.hidden_sizes)}}
 
 
-def make_peer(trainer: str, env, seed: int, steps: int, warmup: int):
-  """SBX's or SB3's SAC on ``env`` with ``peer_settings``."""
+def make_peer(trainer: str, env, seed: int, steps: int, warmup: int, sb3_device: str = "cpu"):
+  """SBX's or SB3's SAC on ``env`` with ``peer_settings``; SB3's networks on PyTorch's
+  ``sb3_device`` (SBX's on JAX's default device)."""
   if trainer == "sbx":
     from sbx import SAC
 
@@ -137,7 +138,8 @@ def make_peer(trainer: str, env, seed: int, steps: int, warmup: int):
     from stable_baselines3 import SAC
 
     _torch_one_thread_if_limited()
-    return SAC("MlpPolicy", env, seed=seed, verbose=0, device="cpu", **peer_settings(steps, warmup))
+    return SAC("MlpPolicy", env, seed=seed, verbose=0, device=sb3_device,
+               **peer_settings(steps, warmup))
   raise ValueError(f"unknown peer {trainer!r}; valid: {', '.join(PEERS)}")
 
 
@@ -159,10 +161,12 @@ class PeerCase:
   them); ``call()`` runs and times ``chunk_steps`` more learning steps (SB3's ``learn`` continued,
   no evaluation)."""
 
-  def __init__(self, trainer: str, task: str, chunk_steps: int, untimed_steps: int):
+  def __init__(self, trainer: str, task: str, chunk_steps: int, untimed_steps: int,
+               sb3_device: str = "cpu"):
     self.trainer, self.task, self.seeds, self.steps_per_chunk = trainer, task, 1, chunk_steps
     warmup = paper_warmup_steps()
-    self.model = make_peer(trainer, make_gym_env(task), seed=0, steps=1_000_000, warmup=warmup)
+    self.model = make_peer(trainer, make_gym_env(task), seed=0, steps=1_000_000, warmup=warmup,
+                           sb3_device=sb3_device)
     t = time.perf_counter()
     self.model.learn(total_timesteps=warmup)
     self.random_sps = warmup / (time.perf_counter() - t)
@@ -249,9 +253,12 @@ def speed_ratios(rows: list[dict]) -> dict:
 
 
 def machine_info() -> dict:
+  import jax
+
   from benchmarks.bench import cpu_model, versions
 
   return {"cpu_model": cpu_model(), "cpu_cores": len(os.sched_getaffinity(0)),
+          "jax_devices": [str(d) for d in jax.devices()],
           "versions": versions(("jax", "jaxlib", "flax", "optax", "mujoco", "gymnasium", "sbx",
                                 "stable_baselines3", "torch")),
           "xla_flags": os.environ.get("XLA_FLAGS", ""), "load_average": os.getloadavg()}
@@ -264,7 +271,8 @@ def run_speed(ns) -> int:
   out.mkdir(parents=True, exist_ok=True)
   result = {"command": "python -m benchmarks.peers " + " ".join(sys.argv[1:]),
             "date": _dt.datetime.now().astimezone().isoformat(timespec="seconds"),
-            "one_thread": ns.one_thread, "machine": machine_info(), "rows": []}
+            "one_thread": ns.one_thread, "sb3_device": ns.sb3_device, "machine": machine_info(),
+            "rows": []}
 
   def save():  # after every row, so a crash keeps what was measured
     result["machine"]["load_average_now"] = os.getloadavg()
@@ -274,7 +282,8 @@ def run_speed(ns) -> int:
   for task in ns.tasks:
     _log(f"{task}: building, compiling and warming up every case")
     cases = [OurCase(task, n, max(1, ns.chunk_steps // (100 * n)), ns.one_thread) for n in ns.seeds]
-    cases += [PeerCase(peer, task, ns.chunk_steps, ns.untimed_steps) for peer in ns.peers]
+    cases += [PeerCase(peer, task, ns.chunk_steps, ns.untimed_steps, ns.sb3_device)
+              for peer in ns.peers]
     result["rows"] += speed_rows(cases, ns.timed_steps)
     save()
     del cases
@@ -515,6 +524,8 @@ def parser() -> argparse.ArgumentParser:
                      help="env steps per timed chunk, summed over seeds (ours: whole epochs, >= 1)")
   speed.add_argument("--untimed-steps", type=int, default=500,
                      help="a peer's learning steps run untimed first (SBX compiles in them)")
+  speed.add_argument("--sb3-device", choices=("cpu", "cuda"), default="cpu",
+                     help="PyTorch device of SB3's networks (SBX's and ours: JAX's default device)")
   learn = sub.add_parser("learn", help="learning curves on Hopper-v5")
   learn.add_argument("--trainer", choices=TRAINERS, required=True)
   learn.add_argument("--task", default=LEARNING_TASK, help="gym task (default gym_hopper)")

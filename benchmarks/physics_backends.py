@@ -70,9 +70,9 @@ def time_env_step(task_name: str, backend: str, members: int, steps: int = 100, 
 
 
 def time_host_step(task_name: str, members: int, steps: int = 100,
-                   threads: int | None = None) -> float:
-  """Milliseconds per ``Batch.step`` of ``members`` simulations from numpy (no JAX): host
-  physics."""
+                   threads: int | None = None) -> tuple[float, float]:
+  """Milliseconds per ``Batch.step`` of ``members`` simulations from numpy (no JAX), and of it the
+  post-constraint pass (0 for tasks that read no post-constraint field): host physics."""
   from mqes_jax.envs import make_task
 
   task = make_task(task_name, 100, physics="mujoco", physics_threads=threads)
@@ -82,10 +82,12 @@ def time_host_step(task_name: str, members: int, steps: int = 100,
   rng = np.random.default_rng(0)
   ctrl = rng.uniform(-1, 1, (steps, members, host.model.nu)).astype(np.float32)
   host.step(words, ctrl[0])
+  post_before = host.host_seconds["post_constraint"]
   t0 = time.perf_counter()
   for t in range(steps):
     words, _, _, _ = host.step(words, ctrl[t])
-  return 1e3 * (time.perf_counter() - t0) / steps
+  post = host.host_seconds["post_constraint"] - post_before
+  return 1e3 * (time.perf_counter() - t0) / steps, 1e3 * post / steps
 
 
 def run_env(ns) -> list[dict]:
@@ -103,7 +105,9 @@ def run_env(ns) -> list[dict]:
         row = {"task": task, "backend": backend, "members": members,
                "physics_iterations": ns.physics_iterations or "model's", "ms_per_step": round(ms, 4)}
         if backend == "mujoco":
-          row["host_ms_per_step"] = round(time_host_step(task, members, threads=ns.threads), 4)
+          host_ms, post_ms = time_host_step(task, members, threads=ns.threads)
+          row["host_ms_per_step"] = round(host_ms, 4)
+          row["host_post_constraint_ms"] = round(post_ms, 4)
         rows.append(row)
         print(json.dumps(row), flush=True)
   return rows
