@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import csv
 import datetime as _dt
+import fcntl
 import io
 import json
 import os
@@ -332,15 +333,25 @@ def _evaluator(trainer: str, seed: int, path: Path, every: int, episodes: int, t
 
 
 def learn_peer(trainer: str, seed: int, ns, out: Path) -> None:
+  """One peer seed's curve into ``out/<trainer>-seed<k>.csv``; skipped where that is complete, or
+  is being learned by another process (several ``learn`` processes can share a seed list)."""
   path = out / f"{trainer}-seed{seed}.csv"
   if path.exists() and _last_steps(path) >= ns.steps:
     _log(f"{path} is complete; skipping")
     return
-  model = make_peer(trainer, make_gym_env(ns.task), seed=seed, steps=ns.steps, warmup=ns.warmup)
-  t = time.perf_counter()
-  model.learn(total_timesteps=ns.steps,
-              callback=_evaluator(trainer, seed, path, ns.eval_every, ns.eval_episodes, ns.task))
-  _log(f"{trainer} seed {seed}: {ns.steps} steps in {time.perf_counter() - t:.0f}s")
+  with open(out / f".{path.stem}.lock", "w") as lock:
+    try:
+      fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)  # released when this process ends
+    except BlockingIOError:
+      _log(f"{path} is being learned by another process; skipping")
+      return
+    if path.exists() and _last_steps(path) >= ns.steps:  # finished while we waited to look
+      return
+    model = make_peer(trainer, make_gym_env(ns.task), seed=seed, steps=ns.steps, warmup=ns.warmup)
+    t = time.perf_counter()
+    model.learn(total_timesteps=ns.steps,
+                callback=_evaluator(trainer, seed, path, ns.eval_every, ns.eval_episodes, ns.task))
+    _log(f"{trainer} seed {seed}: {ns.steps} steps in {time.perf_counter() - t:.0f}s")
 
 
 def _last_steps(path: Path) -> int:

@@ -59,3 +59,32 @@ def test_seeds_short_of_the_longest_curve_are_left_out():
   kept, cut = peers.complete_curves(curves)
   assert set(kept["sbx"]) == {0} and set(kept["ours"]) == {0}
   assert cut == {"sbx": [1]}
+
+
+def test_a_seed_another_process_is_learning_is_skipped(tmp_path, monkeypatch):
+  import fcntl
+  import subprocess
+  import sys
+  import types
+
+  made = []
+  monkeypatch.setattr(peers, "make_peer", lambda *a, **k: made.append(a) or 1 / 0)
+  monkeypatch.setattr(peers, "make_gym_env", lambda task: None)
+  ns = types.SimpleNamespace(steps=1000, task="gym_hopper", warmup=100, eval_every=100,
+                             eval_episodes=1)
+  holder = subprocess.Popen([sys.executable, "-c", (
+      "import fcntl, sys, time; f = open(sys.argv[1], 'w'); fcntl.flock(f, fcntl.LOCK_EX); "
+      "print('held', flush=True); time.sleep(60)"), str(tmp_path / ".sbx-seed3.lock")],
+      stdout=subprocess.PIPE, text=True)
+  try:
+    assert holder.stdout.readline().strip() == "held"
+    peers.learn_peer("sbx", 3, ns, tmp_path)  # another process holds seed 3: not started here
+    assert made == [] and not (tmp_path / "sbx-seed3.csv").exists()
+  finally:
+    holder.kill()
+    holder.wait()
+  with pytest.raises(ZeroDivisionError):  # released: this process takes the seed
+    peers.learn_peer("sbx", 3, ns, tmp_path)
+  assert len(made) == 1
+  with open(tmp_path / ".sbx-seed3.lock") as f:  # and lets it go when done (here: on its error)
+    fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
