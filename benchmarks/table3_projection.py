@@ -90,6 +90,28 @@ def _gradient_step_ms(trainer, states, iterations: int = 100) -> float:
   return 1e3 * (time.perf_counter() - t) / iterations
 
 
+def epoch_costs(warm: dict, train: dict, last: dict, epochs_per_chunk: int):
+  """(s per warm-up epoch, s per training epoch, s per evaluation) from three timed chunks of
+  ``epochs_per_chunk`` epochs: a warm-up one, a training one and the run's last, each
+  {"seconds", "evaluations"}. An evaluation's cost is the last chunk's excess over the training
+  chunk per extra evaluation; None when both hold as many (every epoch evaluated: the epochs'
+  costs include it)."""
+  extra = last["evaluations"] - train["evaluations"]
+  eval_s = (last["seconds"] - train["seconds"]) / extra if extra else None
+  per_eval = eval_s or 0.0
+  return ((warm["seconds"] - warm["evaluations"] * per_eval) / epochs_per_chunk,
+          (train["seconds"] - train["evaluations"] * per_eval) / epochs_per_chunk, eval_s)
+
+
+def run_seconds(config, warm_epoch_s: float, train_epoch_s: float, eval_s: float | None) -> float:
+  """The whole run's seconds, compile aside: each epoch at its kind's cost, plus each evaluation
+  its schedule makes (none apart when ``eval_s`` is None: they are in the epochs' costs)."""
+  evaluations = sum(bool(evaluation_due(config, f)) for f in range(config.num_epochs))
+  return (config.warmup_epochs * warm_epoch_s
+          + (config.num_epochs - config.warmup_epochs) * train_epoch_s
+          + (evaluations * eval_s if eval_s is not None else 0.0))
+
+
 def measure_program(cell, epochs_per_chunk: int, gradient_steps: bool = False, log=print) -> dict:
   """Compiles ``cell``'s program as the sweep does (but for chunks of ``epochs_per_chunk``),
   times its chunks and projects its minutes."""
@@ -140,16 +162,8 @@ def measure_program(cell, epochs_per_chunk: int, gradient_steps: bool = False, l
   train = run_chunk("training", [f for f in quiet if _evaluations(config, f) == _evaluations(
       config, quiet[0])][len(quiet) // 4])
   last = run_chunk("last", config.num_epochs - e)
-  # One evaluation's cost: the last chunk's excess over the training chunk, per extra evaluation
-  # (0 when both have as many: every epoch is evaluated, and the epochs' costs include it).
-  extra = last["evaluations"] - train["evaluations"]
-  eval_s = (last["seconds"] - train["seconds"]) / extra if extra else 0.0
-  warm_epoch_s = (warm["seconds"] - warm["evaluations"] * eval_s) / e
-  train_epoch_s = (train["seconds"] - train["evaluations"] * eval_s) / e
-  due = [bool(evaluation_due(config, f)) for f in range(config.num_epochs)]
-  projected_s = (compile_s + config.warmup_epochs * warm_epoch_s
-                 + (config.num_epochs - config.warmup_epochs) * train_epoch_s
-                 + (sum(due) * eval_s if extra else 0.0))
+  warm_epoch_s, train_epoch_s, eval_s = epoch_costs(warm, train, last, e)
+  projected_s = compile_s + run_seconds(config, warm_epoch_s, train_epoch_s, eval_s)
   row = {
       "program": cell.name,
       "members": n,
@@ -158,11 +172,11 @@ def measure_program(cell, epochs_per_chunk: int, gradient_steps: bool = False, l
       "gym_version": config.gym_version,
       "eval_every": config.eval_every,
       "eval_final_epochs": config.eval_final_epochs,
-      "evaluations": sum(due),
+      "evaluations": sum(bool(evaluation_due(config, f)) for f in range(config.num_epochs)),
       "compile_s": round(compile_s, 1),
       "warmup_ms_per_iteration": round(1e3 * warm_epoch_s / config.iterations_per_epoch, 3),
       "training_ms_per_iteration": round(1e3 * train_epoch_s / config.iterations_per_epoch, 3),
-      "evaluation_s": round(eval_s, 4) if extra else None,
+      "evaluation_s": round(eval_s, 4) if eval_s is not None else None,
       "warmup_epoch_s": round(warm_epoch_s, 4),
       "training_epoch_s": round(train_epoch_s, 4),
       "projected_minutes": round(projected_s / 60, 2),
@@ -186,13 +200,24 @@ def write_projection(out: Path, rows: list[dict], meta: dict) -> dict:
 
 
 def merge_rows(path: Path, rows: list[dict], meta: dict) -> dict:
-  """``path``'s projection with ``rows`` in place of those of the same programs."""
+  """``path``'s projection with ``rows`` in place of those of the same programs and labels.
+
+  ``total_device_minutes`` and ``longest_program_minutes`` are those of the unlabelled rows (the
+  sweep as it is); labelled rows (e.g. ``before``: other settings, for comparison) are totalled
+  apart, per label, in ``minutes_by_label``."""
   data = json.loads(path.read_text()) if path.exists() else {"programs": []}
-  keep = [r for r in data["programs"] if r["program"] not in {x["program"] for x in rows}]
+  key = lambda r: (r["program"], r.get("label", ""))
+  keep = [r for r in data["programs"] if key(r) not in {key(x) for x in rows}]
   data["programs"] = keep + rows
   data.update(meta)
-  data["total_device_minutes"] = round(sum(r["projected_minutes"] for r in data["programs"]), 1)
-  data["longest_program_minutes"] = max(r["projected_minutes"] for r in data["programs"])
+  by_label: dict[str, list[float]] = {}
+  for r in data["programs"]:
+    by_label.setdefault(r.get("label", ""), []).append(r["projected_minutes"])
+  current = by_label.pop("", [])
+  data["total_device_minutes"] = round(sum(current), 1) if current else None
+  data["longest_program_minutes"] = max(current) if current else None
+  data["minutes_by_label"] = {label: {"total": round(sum(m), 1), "longest": max(m)}
+                              for label, m in sorted(by_label.items())}
   return data
 
 
@@ -208,7 +233,8 @@ def main(argv=None) -> int:
   parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                       help="a setting over the sweep's, e.g. eval_every=1 (repeatable)")
   parser.add_argument("--label", default="",
-                      help="appended to each program's name in projection.json (e.g. 'before')")
+                      help="marks rows measured with other settings (e.g. 'before'): they are "
+                           "totalled apart from the sweep's own")
   parser.add_argument("--out", default=None,
                       help="folder of projection.json (default benchmarks/results/table3-projection-<card>-<date>)")
   parser.add_argument("--epochs-per-chunk", type=int, default=5,
@@ -224,7 +250,9 @@ def main(argv=None) -> int:
       parser.error("--merge needs --out")
     for path in ns.merge:
       other = json.loads(Path(path).read_text())
-      meta = {k: v for k, v in other.items() if k not in ("programs", "total_device_minutes", "longest_program_minutes")}
+      meta = {k: v for k, v in other.items()
+              if k not in ("programs", "total_device_minutes", "longest_program_minutes",
+                           "minutes_by_label")}
       write_projection(out, other["programs"], meta)
     print(json.dumps({k: v for k, v in json.loads((out / "projection.json").read_text()).items() if k != "programs"}))
     return 0
@@ -237,8 +265,7 @@ def main(argv=None) -> int:
                                     "share_programs": True, **parse_settings(ns.set)})
       for cell in sweep.cells:
         row = measure_program(cell, ns.epochs_per_chunk, ns.gradient_steps)
-        if ns.label:
-          row["program"] += f" [{ns.label}]"
+        row["label"] = ns.label
         row["settings"] = ns.set
         rows.append(row)
         meta = {"card": card_name(), "device_kind": jax.devices()[0].device_kind,

@@ -1,0 +1,57 @@
+"""benchmarks/table3_projection.py's cost model: the costs it solves from timed chunks, and the
+run it prices with them."""
+
+import json
+
+import pytest
+
+from benchmarks import table3_projection as proj
+from mqes_jax.config import TrainConfig
+from mqes_jax.train import evaluation_due
+
+WARM, TRAIN, EVAL = 0.7, 1.9, 0.45  # s per warm-up epoch, per training epoch, per evaluation
+
+
+def _chunk(config, first_epoch):
+  """A chunk's seconds under the known costs, epoch by epoch."""
+  epochs = range(first_epoch, first_epoch + config.chunk_epochs)
+  evaluations = sum(bool(evaluation_due(config, f)) for f in epochs)
+  seconds = sum(WARM if f < config.warmup_epochs else TRAIN for f in epochs) + evaluations * EVAL
+  return {"seconds": seconds, "evaluations": evaluations}
+
+
+@pytest.mark.parametrize("eval_every, final", [(25, 10), (10, 10), (4, 5)])
+def test_the_costs_solved_from_three_chunks_price_the_run_epoch_by_epoch(eval_every, final):
+  config = TrainConfig(steps=125_000, warmup_steps=10_000, epochs_per_chunk=5,
+                       eval_every=eval_every, eval_final_epochs=final)
+  e, n = config.chunk_epochs, config.num_epochs
+  warm = _chunk(config, 0)
+  train = _chunk(config, min(range(config.warmup_epochs, n - e, e),
+                             key=lambda f: proj._evaluations(config, f)))
+  last = _chunk(config, n - e)
+  assert last["evaluations"] == e  # the final window: every epoch evaluated
+  warm_s, train_s, eval_s = proj.epoch_costs(warm, train, last, e)
+  assert (warm_s, train_s, eval_s) == (pytest.approx(WARM), pytest.approx(TRAIN), pytest.approx(EVAL))
+  every_epoch = sum(_chunk(config, f)["seconds"] for f in range(0, n, e))
+  assert proj.run_seconds(config, warm_s, train_s, eval_s) == pytest.approx(every_epoch)
+
+
+def test_when_every_epoch_is_evaluated_the_epochs_costs_hold_the_evaluations():
+  config = TrainConfig(steps=20_000, warmup_steps=2_000, epochs_per_chunk=5, eval_every=1)
+  chunk = lambda first: {"seconds": 5 * ((WARM if first < 20 else TRAIN) + EVAL), "evaluations": 5}
+  warm_s, train_s, eval_s = proj.epoch_costs(chunk(0), chunk(100), chunk(195), 5)
+  assert eval_s is None and train_s == pytest.approx(TRAIN + EVAL)
+  assert proj.run_seconds(config, warm_s, train_s, eval_s) == pytest.approx(
+      20 * (WARM + EVAL) + 180 * (TRAIN + EVAL))
+
+
+def test_labelled_rows_are_totalled_apart_from_the_sweeps_own(tmp_path):
+  row = lambda program, minutes, label="": {"program": program, "projected_minutes": minutes,
+                                            "label": label}
+  proj.write_projection(tmp_path, [row("hopper", 8.0), row("ant", 22.0)], {"card": "h200"})
+  proj.write_projection(tmp_path, [row("hopper", 16.0, "before")], {"card": "h200"})
+  data = proj.write_projection(tmp_path, [row("ant", 21.0)], {"card": "h200"})  # a re-measure
+  assert data["total_device_minutes"] == 29.0 and data["longest_program_minutes"] == 21.0
+  assert data["minutes_by_label"] == {"before": {"total": 16.0, "longest": 16.0}}
+  assert len(data["programs"]) == 3
+  assert json.loads((tmp_path / "projection.json").read_text()) == data
