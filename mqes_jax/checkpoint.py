@@ -212,7 +212,7 @@ class _LateReadErrors:
 
   def divert_to(self, path: Path) -> None:
     self.path = path
-    if self._hooks is None:
+    if sys.unraisablehook != self._unraisablehook:  # not installed, or replaced since (pytest does)
       self._hooks = sys.excepthook, sys.unraisablehook
       sys.excepthook, sys.unraisablehook = self._excepthook, self._unraisablehook
 
