@@ -486,12 +486,17 @@ def run_report(ns) -> int:
   if not curves:
     print(f"peers report: error: no learning curves in {folder / 'learning'}", file=sys.stderr)
     return 2
-  speed = json.loads((folder / "speed.json").read_text()) if (folder / "speed.json").exists() else {}
+  speed_path = Path(ns.speed_from or folder) / "speed.json"
+  if ns.speed_from and not speed_path.exists():
+    print(f"peers report: error: --speed-from {ns.speed_from}: no speed.json there", file=sys.stderr)
+    return 2
+  speed = json.loads(speed_path.read_text()) if speed_path.exists() else {}
   curves, incomplete = complete_curves(curves)
   scores = final_scores(curves)
   result = {k: speed.get(k) for k in ("ratio_vs_sbx_1_seed", "ratio_vs_sbx_16_seeds",
                                       "ratio_vs_sb3_1_seed", "ratio_vs_sb3_16_seeds")}
-  result |= {"speed_rows": speed.get("rows", []), "learning_task": ns.task,
+  result |= {"speed_from": str(speed_path) if speed else None,
+             "speed_rows": speed.get("rows", []), "learning_task": ns.task,
              "final_score": scores, "final_score_rule":
              f"mean over seeds of each seed's mean of its last {FINAL_EVALUATIONS} evaluations; "
              "95% percentile bootstrap over seeds (2000 resamples)",
@@ -552,6 +557,8 @@ def parser() -> argparse.ArgumentParser:
   report = sub.add_parser("report", help="final scores, peers.json and learning.png")
   report.add_argument("folder")
   report.add_argument("--task", default=LEARNING_TASK)
+  report.add_argument("--speed-from", default=None, metavar="FOLDER",
+                      help="take the speed rows from FOLDER/speed.json (default: the folder's own)")
   return p
 
 

@@ -88,3 +88,25 @@ def test_a_seed_another_process_is_learning_is_skipped(tmp_path, monkeypatch):
   assert len(made) == 1
   with open(tmp_path / ".sbx-seed3.lock") as f:  # and lets it go when done (here: on its error)
     fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+
+
+def test_the_report_takes_its_speed_rows_from_another_folder_when_told(tmp_path):
+  import json
+
+  learning, speed = tmp_path / "learn", tmp_path / "speed"
+  (learning / "learning").mkdir(parents=True)
+  speed.mkdir()
+  for trainer, level in (("ours", 10.0), ("sbx", 20.0)):
+    rows = [{"trainer": trainer, "seed": 0, "env_steps": 1000 * k, "eval_return": level,
+             "wall_s": 1.0} for k in range(1, 11)]
+    (learning / "learning" / f"{trainer}-seed0.csv").write_text(peers.learning_csv(rows))
+  rows = [_row("ours", "gym_hopper", 1, 120.0), _row("sbx", "gym_hopper", 1, 80.0)]
+  (speed / "speed.json").write_text(json.dumps({"rows": rows, **peers.speed_ratios(rows)}))
+  ns = peers.parser().parse_args(["report", str(learning), "--speed-from", str(speed)])
+  assert peers.run_report(ns) == 0
+  out = json.loads((learning / "peers.json").read_text())
+  assert out["ratio_vs_sbx_1_seed"] == {"gym_hopper": pytest.approx(1.5)}
+  assert out["speed_from"] == str(speed / "speed.json")
+  assert out["final_score"]["sbx"]["final_score"] == pytest.approx(20.0)
+  ns = peers.parser().parse_args(["report", str(learning), "--speed-from", str(tmp_path)])
+  assert peers.run_report(ns) == 2  # no speed.json there: said, not silently left out
