@@ -339,19 +339,24 @@ def learn_peer(trainer: str, seed: int, ns, out: Path) -> None:
   if path.exists() and _last_steps(path) >= ns.steps:
     _log(f"{path} is complete; skipping")
     return
-  with open(out / f".{path.stem}.lock", "w") as lock:
+  lock_path = out / f".{path.stem}.lock"
+  with open(lock_path, "w") as lock:
     try:
       fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)  # released when this process ends
     except BlockingIOError:
       _log(f"{path} is being learned by another process; skipping")
       return
-    if path.exists() and _last_steps(path) >= ns.steps:  # finished while we waited to look
-      return
-    model = make_peer(trainer, make_gym_env(ns.task), seed=seed, steps=ns.steps, warmup=ns.warmup)
-    t = time.perf_counter()
-    model.learn(total_timesteps=ns.steps,
-                callback=_evaluator(trainer, seed, path, ns.eval_every, ns.eval_episodes, ns.task))
-    _log(f"{trainer} seed {seed}: {ns.steps} steps in {time.perf_counter() - t:.0f}s")
+    try:
+      if path.exists() and _last_steps(path) >= ns.steps:  # finished while we looked
+        return
+      model = make_peer(trainer, make_gym_env(ns.task), seed=seed, steps=ns.steps,
+                        warmup=ns.warmup)
+      t = time.perf_counter()
+      model.learn(total_timesteps=ns.steps,
+                  callback=_evaluator(trainer, seed, path, ns.eval_every, ns.eval_episodes, ns.task))
+      _log(f"{trainer} seed {seed}: {ns.steps} steps in {time.perf_counter() - t:.0f}s")
+    finally:  # a process that opened it meanwhile locks it next, and finds the CSV complete
+      lock_path.unlink(missing_ok=True)
 
 
 def _last_steps(path: Path) -> int:

@@ -62,7 +62,6 @@ def test_seeds_short_of_the_longest_curve_are_left_out():
 
 
 def test_a_seed_another_process_is_learning_is_skipped(tmp_path, monkeypatch):
-  import fcntl
   import subprocess
   import sys
   import types
@@ -86,8 +85,7 @@ def test_a_seed_another_process_is_learning_is_skipped(tmp_path, monkeypatch):
   with pytest.raises(ZeroDivisionError):  # released: this process takes the seed
     peers.learn_peer("sbx", 3, ns, tmp_path)
   assert len(made) == 1
-  with open(tmp_path / ".sbx-seed3.lock") as f:  # and lets it go when done (here: on its error)
-    fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+  assert not (tmp_path / ".sbx-seed3.lock").exists()  # let go when done (here: on its error)
 
 
 def test_the_report_takes_its_speed_rows_from_another_folder_when_told(tmp_path):
