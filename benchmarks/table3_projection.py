@@ -61,8 +61,10 @@ def _host(trainer):
   return getattr(physics, "host", None)
 
 
-def _evaluations(config, first_epoch: int) -> int:
-  return sum(bool(evaluation_due(config, e)) for e in range(first_epoch, first_epoch + config.chunk_epochs))
+def _evaluations(config, first_epoch: int = 0, epochs: int | None = None) -> int:
+  """Evaluations the schedule makes in ``epochs`` epochs from ``first_epoch`` (None: a chunk's)."""
+  epochs = config.chunk_epochs if epochs is None else epochs
+  return sum(bool(evaluation_due(config, e)) for e in range(first_epoch, first_epoch + epochs))
 
 
 def _gradient_step_ms(trainer, states, iterations: int = 100) -> float:
@@ -106,7 +108,7 @@ def epoch_costs(warm: dict, train: dict, last: dict, epochs_per_chunk: int):
 def run_seconds(config, warm_epoch_s: float, train_epoch_s: float, eval_s: float | None) -> float:
   """The whole run's seconds, compile aside: each epoch at its kind's cost, plus each evaluation
   its schedule makes (none apart when ``eval_s`` is None: they are in the epochs' costs)."""
-  evaluations = sum(bool(evaluation_due(config, f)) for f in range(config.num_epochs))
+  evaluations = _evaluations(config, 0, config.num_epochs)
   return (config.warmup_epochs * warm_epoch_s
           + (config.num_epochs - config.warmup_epochs) * train_epoch_s
           + (evaluations * eval_s if eval_s is not None else 0.0))
@@ -172,7 +174,7 @@ def measure_program(cell, epochs_per_chunk: int, gradient_steps: bool = False, l
       "gym_version": config.gym_version,
       "eval_every": config.eval_every,
       "eval_final_epochs": config.eval_final_epochs,
-      "evaluations": sum(bool(evaluation_due(config, f)) for f in range(config.num_epochs)),
+      "evaluations": _evaluations(config, 0, config.num_epochs),
       "compile_s": round(compile_s, 1),
       "warmup_ms_per_iteration": round(1e3 * warm_epoch_s / config.iterations_per_epoch, 3),
       "training_ms_per_iteration": round(1e3 * train_epoch_s / config.iterations_per_epoch, 3),

@@ -103,8 +103,9 @@ class _HostBatches:
     # no more threads than simulations: idle threads only add synchronisation
     batch = mujoco.batch.Batch(self.model, nsim=n, nthread=min(self.threads, n),
                                persistent=persistent)
-    names = [n for n in (*self.readouts, "qpos", "qvel", "ctrl") if n not in self.post_constraint]
-    return _Slot(batch, dict.fromkeys(names))
+    names = [name for name in (*self.readouts, "qpos", "qvel", "ctrl")
+             if name not in self.post_constraint]
+    return _Slot(batch, names)
 
   def _read(self, slot, n, post):
     his, los = [], []
