@@ -3,13 +3,16 @@
 # given, its projection.json and log returned under $OUT/proj.
 #
 #   bash benchmarks/gpu_projection.sh "TASKS TASKS ..." ["GROUP GROUP ..."] [more arguments]
-#   (each TASKS comma separated, e.g. "gym_ant,gym_sparse_ant", one program; each GROUP a
-#   comma-separated list of algorithms, one program each; more arguments go to the benchmark,
-#   e.g. --set eval_every=1 --label before --gradient-steps)
+#   (each TASKS comma separated, e.g. "gym_ant,gym_sparse_ant", one program, or TASKS:ALGOS, that
+#   set with its own algorithms; each GROUP a comma-separated list of algorithms, one program each;
+#   more arguments go to the benchmark, e.g. --set eval_every=1 --label before --gradient-steps)
 #   env: LIMIT_S (560: the benchmark is stopped after this many seconds; the programs measured by
-#        then are in projection.json, which is rewritten after each), CONCURRENT (0; 1: each TASKS
-#        in a process of its own, all at once, under NVIDIA's multi-process service, each writing
-#        $OUT/proj/concurrent-N/projection.json: two programs sharing the card and the host)
+#        then are in projection.json, which is rewritten after each), CONCURRENT (0; 1: lanes,
+#        separated by "|" in the first argument, e.g. "gym_hopper,gym_sparse_hopper gym_pusher |
+#        gym_ant,gym_sparse_ant", each a process of its own that measures its programs one after
+#        another, all lanes at once under NVIDIA's multi-process service, each on its share of the
+#        host's cores (THREADS: physics threads per lane, default cores / lanes), each writing
+#        $OUT/proj/lane-N/projection.json: Table 3 run as lanes sharing the card and the host)
 #
 # Merge a returned projection.json into the card's folder here with
 # `python -m benchmarks.table3_projection --merge RETURNED.json --out benchmarks/results/...`.
@@ -29,15 +32,19 @@ if [ "${CONCURRENT:-0}" = 1 ]; then
   if mps_start > "$OUT/proj/mps_start.txt" 2>&1; then echo "MPS on" | tee -a "$OUT/proj/card.txt"
   else echo "MPS did not start ($OUT/proj/mps_start.txt): processes take turns on the card" | tee -a "$OUT/proj/card.txt"
   fi
+  IFS='|' read -r -a lanes <<< "$1"
+  threads=${THREADS:-$(( $(nproc) / ${#lanes[@]} ))}
   i=0; pids=()
-  for tasks in $1; do
+  for lane in "${lanes[@]}"; do
     i=$((i + 1))
-    project "$OUT/proj/concurrent-$i" --tasks "$tasks" "${@:3}" > "$OUT/proj/concurrent-$i.log" 2>&1 &
+    # shellcheck disable=SC2086  # a lane's task sets are words
+    project "$OUT/proj/lane-$i" --tasks $lane --lane "$i" --set "physics_threads=$threads" "${@:3}" \
+      > "$OUT/proj/lane-$i.log" 2>&1 &
     pids+=($!)
   done
   wait "${pids[@]}"
   mps_stop > /dev/null 2>&1
-  grep -h -v -i "settotalmass\|^$" "$OUT"/proj/concurrent-*.log | tee -a "$OUT/proj/log.txt"
+  grep -h -v -i "settotalmass\|^$" "$OUT"/proj/lane-*.log | tee -a "$OUT/proj/log.txt"
 else
   project "$OUT/proj" --tasks $1 "${@:3}" 2>&1 | grep -v -i "settotalmass\|^$" | tee -a "$OUT/proj/log.txt"
 fi

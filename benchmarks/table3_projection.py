@@ -18,7 +18,8 @@ members' gradient steps alone (vmapped, 100 in a scan): the rest of a training i
 policies, the buffer, the callback's round trip and the metrics.
 
 Rows are merged into ``DIR/projection.json`` (by program), so the programs can be measured over
-several device calls; ``total_device_minutes`` sums the rows there.
+several device calls; ``total_device_minutes`` sums the rows there, or with ``--lane`` (programs
+timed in processes running at once, one sequence of programs per lane) takes the longest lane.
 """
 
 from __future__ import annotations
@@ -201,39 +202,68 @@ def write_projection(out: Path, rows: list[dict], meta: dict) -> dict:
   return data
 
 
+def lane_minutes(rows: list[dict]) -> float:
+  """Device minutes of ``rows``: their programs one after another in each lane (``row["lane"]``,
+  default 0), the lanes at once (each row timed while the other lanes ran)."""
+  lanes: dict[int, float] = {}
+  for r in rows:
+    lanes[r.get("lane", 0)] = lanes.get(r.get("lane", 0), 0.0) + r["projected_minutes"]
+  return round(max(lanes.values()), 1)
+
+
 def merge_rows(path: Path, rows: list[dict], meta: dict) -> dict:
   """``path``'s projection with ``rows`` in place of those of the same programs and labels.
 
   ``total_device_minutes`` and ``longest_program_minutes`` are those of the unlabelled rows (the
-  sweep as it is); labelled rows (e.g. ``before``: other settings, for comparison) are totalled
-  apart, per label, in ``minutes_by_label``."""
+  sweep as it is), priced by ``lane_minutes``; labelled rows (e.g. ``before``: other settings, for
+  comparison) are totalled apart, per label, in ``minutes_by_label``."""
   data = json.loads(path.read_text()) if path.exists() else {"programs": []}
   key = lambda r: (r["program"], r.get("label", ""))
   keep = [r for r in data["programs"] if key(r) not in {key(x) for x in rows}]
   data["programs"] = keep + rows
   data.update(meta)
-  by_label: dict[str, list[float]] = {}
+  by_label: dict[str, list[dict]] = {}
   for r in data["programs"]:
-    by_label.setdefault(r.get("label", ""), []).append(r["projected_minutes"])
+    by_label.setdefault(r.get("label", ""), []).append(r)
   current = by_label.pop("", [])
-  data["total_device_minutes"] = round(sum(current), 1) if current else None
-  data["longest_program_minutes"] = max(current) if current else None
-  data["minutes_by_label"] = {label: {"total": round(sum(m), 1), "longest": max(m)}
-                              for label, m in sorted(by_label.items())}
+  data["total_device_minutes"] = lane_minutes(current) if current else None
+  data["longest_program_minutes"] = max(r["projected_minutes"] for r in current) if current else None
+  data["minutes_by_label"] = {label: {"total": lane_minutes(rs),
+                                      "longest": max(r["projected_minutes"] for r in rs)}
+                              for label, rs in sorted(by_label.items())}
   return data
+
+
+def program_specs(task_sets: list[str] | None, algo_groups: str | None) -> list[tuple[list | None, list | None]]:
+  """(tasks, algos) of each program to measure: each task set (comma-separated; ``TASKS:ALGOS``
+  gives that set its own comma-separated algorithms, one program) with each of ``algo_groups``
+  (space-separated groups; None: the sweep's algorithms in one program)."""
+  groups = [g.split(",") for g in algo_groups.split()] if algo_groups else [None]
+  specs = []
+  for spec in task_sets or [None]:
+    if spec is not None and ":" in spec:
+      tasks, algos = spec.split(":", 1)
+      specs.append((tasks.split(","), algos.split(",")))
+    else:
+      specs += [(spec.split(",") if spec else None, algos) for algos in groups]
+  return specs
 
 
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   parser.add_argument("--sweep", default=DEFAULT_SWEEP)
   parser.add_argument("--tasks", nargs="*", default=None,
-                      help="task sets, each comma-separated (default: every task of the sweep)")
+                      help="task sets, each comma-separated, one program each (default: every task "
+                           "of the sweep); TASKS:ALGOS gives a set its own algorithms")
   parser.add_argument("--algo-groups", default=None,
                       help="space-separated groups of comma-separated algorithms, each one program "
                            "(default: all of the sweep's algorithms in one)")
   parser.add_argument("--seeds", type=int, default=None)
   parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                       help="a setting over the sweep's, e.g. eval_every=1 (repeatable)")
+  parser.add_argument("--lane", type=int, default=None,
+                      help="marks rows timed while other lanes (processes) ran at once: the total "
+                           "is then the longest lane's")
   parser.add_argument("--label", default="",
                       help="marks rows measured with other settings (e.g. 'before'): they are "
                            "totalled apart from the sweep's own")
@@ -258,23 +288,22 @@ def main(argv=None) -> int:
       write_projection(out, other["programs"], meta)
     print(json.dumps({k: v for k, v in json.loads((out / "projection.json").read_text()).items() if k != "programs"}))
     return 0
-  groups = [g.split(",") for g in ns.algo_groups.split()] if ns.algo_groups else [None]
-  task_sets = [t.split(",") for t in ns.tasks] if ns.tasks else [None]
-  rows = []
-  for tasks in task_sets:
-    for algos in groups:
-      sweep = load_sweep(ns.sweep, {"tasks": tasks, "algos": algos, "seeds": ns.seeds,
-                                    "share_programs": True, **parse_settings(ns.set)})
-      for cell in sweep.cells:
-        row = measure_program(cell, ns.epochs_per_chunk, ns.gradient_steps)
-        row["label"] = ns.label
-        row["settings"] = ns.set
-        rows.append(row)
-        meta = {"card": card_name(), "device_kind": jax.devices()[0].device_kind,
-                "host_cores": os.cpu_count(), "date": today.isoformat(), "jax": jax.__version__,
-                "python": platform.python_version(), "sweep": ns.sweep,
-                "command": "python -m benchmarks.table3_projection " + " ".join(sys.argv[1:] if argv is None else argv)}
-        data = write_projection(out, rows, meta)  # after each program: a cut call keeps the rest
+  rows, data = [], {}
+  for tasks, algos in program_specs(ns.tasks, ns.algo_groups):
+    sweep = load_sweep(ns.sweep, {"tasks": tasks, "algos": algos, "seeds": ns.seeds,
+                                  "share_programs": True, **parse_settings(ns.set)})
+    for cell in sweep.cells:
+      row = measure_program(cell, ns.epochs_per_chunk, ns.gradient_steps)
+      row["label"] = ns.label
+      row["settings"] = ns.set
+      if ns.lane is not None:
+        row["lane"] = ns.lane
+      rows.append(row)
+      meta = {"card": card_name(), "device_kind": jax.devices()[0].device_kind,
+              "host_cores": os.cpu_count(), "date": today.isoformat(), "jax": jax.__version__,
+              "python": platform.python_version(), "sweep": ns.sweep,
+              "command": "python -m benchmarks.table3_projection " + " ".join(sys.argv[1:] if argv is None else argv)}
+      data = write_projection(out, rows, meta)  # after each program: a cut call keeps the rest
   print(json.dumps({k: v for k, v in data.items() if k != "programs"}))
   return 0 if all(math.isfinite(r["projected_minutes"]) for r in rows) else 1
 

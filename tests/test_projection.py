@@ -55,3 +55,18 @@ def test_labelled_rows_are_totalled_apart_from_the_sweeps_own(tmp_path):
   assert data["minutes_by_label"] == {"before": {"total": 16.0, "longest": 16.0}}
   assert len(data["programs"]) == 3
   assert json.loads((tmp_path / "projection.json").read_text()) == data
+
+
+def test_lanes_run_at_once_so_the_total_is_the_longest_lanes():
+  row = lambda program, minutes, lane: {"program": program, "projected_minutes": minutes, "lane": lane}
+  rows = [row("standup", 4.0, 1), row("hopper", 9.0, 1), row("ant", 22.0, 2), row("pusher", 12.0, 1)]
+  assert proj.lane_minutes(rows) == 25.0  # lane 1: 4 + 9 + 12; lane 2: 22
+  assert proj.lane_minutes([{**r, "lane": 0} for r in rows]) == 47.0  # one lane: one after another
+
+
+def test_a_task_set_may_name_its_own_algorithms():
+  specs = proj.program_specs(["gym_hopper,gym_sparse_hopper", "gym_humanoid:sac,dsac"], "sac mqes_g")
+  assert specs == [(["gym_hopper", "gym_sparse_hopper"], ["sac"]),
+                   (["gym_hopper", "gym_sparse_hopper"], ["mqes_g"]),
+                   (["gym_humanoid"], ["sac", "dsac"])]
+  assert proj.program_specs(None, None) == [(None, None)]
