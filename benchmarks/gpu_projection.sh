@@ -10,9 +10,10 @@
 #        then are in projection.json, which is rewritten after each), CONCURRENT (0; 1: lanes,
 #        separated by "|" in the first argument, e.g. "gym_hopper,gym_sparse_hopper gym_pusher |
 #        gym_ant,gym_sparse_ant", each a process of its own that measures its programs one after
-#        another, all lanes at once under NVIDIA's multi-process service, each on its share of the
-#        host's cores (THREADS: physics threads per lane, default cores / lanes), each writing
-#        $OUT/proj/lane-N/projection.json: Table 3 run as lanes sharing the card and the host)
+#        another, all lanes at once under NVIDIA's multi-process service, each writing
+#        $OUT/proj/lane-N/projection.json: Table 3 run as lanes sharing the card and the host; each
+#        lane's physics uses all host cores, as a sweep's does (a Batch's idle threads sleep), or
+#        THREADS per lane)
 #
 # Merge a returned projection.json into the card's folder here with
 # `python -m benchmarks.table3_projection --merge RETURNED.json --out benchmarks/results/...`.
@@ -33,12 +34,13 @@ if [ "${CONCURRENT:-0}" = 1 ]; then
   else echo "MPS did not start ($OUT/proj/mps_start.txt): processes take turns on the card" | tee -a "$OUT/proj/card.txt"
   fi
   IFS='|' read -r -a lanes <<< "$1"
-  threads=${THREADS:-$(( $(nproc) / ${#lanes[@]} ))}
+  threads=()
+  [ -n "${THREADS:-}" ] && threads=(--set "physics_threads=$THREADS")
   i=0; pids=()
   for lane in "${lanes[@]}"; do
     i=$((i + 1))
     # shellcheck disable=SC2086  # a lane's task sets are words
-    project "$OUT/proj/lane-$i" --tasks $lane --lane "$i" --set "physics_threads=$threads" "${@:3}" \
+    project "$OUT/proj/lane-$i" --tasks $lane --lane "$i" "${threads[@]}" "${@:3}" \
       > "$OUT/proj/lane-$i.log" 2>&1 &
     pids+=($!)
   done
