@@ -323,6 +323,10 @@ def run(ns) -> int:
   except ValueError as e:
     print(f"mqes-jax sweep: error: {e}", file=sys.stderr)
     return 2
+  if not ns.checkpoint_every >= 0:  # NaN too
+    print(f"mqes-jax sweep: error: --checkpoint-every must be a number of seconds >= 0, got "
+          f"{ns.checkpoint_every}", file=sys.stderr)
+    return 2
   if ns.stop_after is not None and ns.stop_after <= 0:
     print(f"mqes-jax sweep: error: --stop-after must be > 0 seconds, got {ns.stop_after}", file=sys.stderr)
     return 2

@@ -282,6 +282,9 @@ def test_stop_after_must_be_positive(tmp_path, capsys):
   f.write_text('tasks = ["point_mass"]\nalgos = ["sac"]\n')
   assert cli.main(["sweep", str(f), "--stop-after", "0", "--out", str(tmp_path / "o")]) == 2
   assert "--stop-after must be > 0 seconds, got 0.0" in capsys.readouterr().err
+  assert cli.main(["sweep", str(f), "--checkpoint-every", "-5", "--out", str(tmp_path / "o")]) == 2
+  assert "--checkpoint-every must be a number of seconds >= 0, got -5.0" in capsys.readouterr().err
+  assert not (tmp_path / "o").exists()  # refused before any run folder or compile
 
 
 def test_a_cell_whose_compile_would_end_past_the_deadline_is_not_started(tmp_path, monkeypatch):
