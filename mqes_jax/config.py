@@ -180,7 +180,7 @@ class TrainConfig:
   epochs_per_chunk: Annotated[int, integer(1)] = 10
   """Epochs per compiled host call (metrics are written after each); rounded down to a divisor of the epoch count."""
   q_bound_factor: Annotated[float, positive()] = 100.0
-  """A member counts as diverged at a gradient step whose |q_mean| passes this many times the largest discounted return its rewards so far allow, (max |r| + alpha |A|) / (1 - gamma): max |r| over the transitions it has stored, alpha |A| the scale of the entropy bonus. metrics.csv's q_bound is the bound, q_over_bound_updates counts such steps."""
+  """A member counts as diverged at a gradient step whose |q_mean| passes this many times the largest discounted return its rewards so far allow, (max |r| + alpha |A|) / (1 - gamma): max |r| over the transitions it has stored, alpha |A| the scale of the entropy bonus (alpha the largest temperature so far: values learnt under it linger after it falls). metrics.csv's q_bound is the bound, q_over_bound_updates counts such steps."""
   stop_diverged: Annotated[bool, BOOLEAN] = False
   """Stop a diverged member's learning: from the gradient step at which its loss or Q-value is not finite, or its |Q| passes q_bound, its gradient steps are not applied; it goes on acting and being evaluated with the parameters it had. metrics.csv's skipped_updates and summary.json's learning_stopped_epoch record when. The other members' results are the same either way."""
   learning: LearningHyperparams = LearningHyperparams()

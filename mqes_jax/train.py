@@ -76,6 +76,9 @@ class SeedState:
   learning_stopped: jax.Array
   """True once ``stop_diverged`` has stopped this member's learning (its gradient steps are no
   longer applied)."""
+  max_alpha: jax.Array
+  """The largest temperature of the gradient steps so far: the entropy-bonus scale of
+  ``q_bound`` (0 before the first)."""
 
 
 class Trainer(NamedTuple):
@@ -370,6 +373,7 @@ def init_state(loop: Loop, key, learning=None, exploration=None, behaviour_index
       task_index=jnp.asarray(task_index, jnp.int32),
       max_abs_reward=jnp.zeros((), jnp.float32),
       learning_stopped=jnp.zeros((), bool),
+      max_alpha=jnp.zeros((), jnp.float32),
   )
 
 
@@ -423,9 +427,13 @@ def _step_with_evaluation(loop: Loop, state: SeedState, action, evaluation_in):
 
 def q_bound(loop: Loop, state: SeedState, alpha):
   """|Q| past which a member counts as diverged: ``q_bound_factor`` times the largest discounted
-  return that the rewards stored so far allow, (max |r| + alpha |A|) / (1 - gamma). alpha |A| is
-  the scale of the soft return's entropy bonus -alpha log pi: the temperature holds the policy's
-  entropy near the target -|A|, and it cannot rise above |A| log 2 (the uniform policy's)."""
+  return that the rewards stored so far allow, (max |r| + alpha |A|) / (1 - gamma), with ``alpha``
+  the largest temperature so far. alpha |A| is the scale of the soft return's entropy bonus
+  -alpha log pi: the temperature holds the policy's entropy near the target -|A|, and it cannot
+  rise above |A| log 2 (the uniform policy's). The largest, not the current, temperature: a value
+  the critic learnt under a larger one lingers for many steps after it falls (on a sparse task
+  before its first reward the temperature falls by orders of magnitude, the values far more
+  slowly)."""
   bonus = alpha * abs(loop.target_entropy)
   return loop.config.q_bound_factor * (state.max_abs_reward + bonus) / (1 - state.learning.gamma)
 
@@ -440,7 +448,9 @@ def _checked_step(loop: Loop, before: SeedState, after: SeedState, metrics: dict
   ``stop_diverged``, the step is not applied once the member has diverged, at this step or before
   (its metrics are then those of the parameters it stopped with)."""
   finite = functools.reduce(jnp.logical_and, [jnp.isfinite(metrics[k]) for k in DIVERGENCE_METRICS])
-  bound = q_bound(loop, before, metrics["alpha"])
+  max_alpha = jnp.maximum(before.max_alpha, metrics["alpha"])
+  after = after.replace(max_alpha=max_alpha)
+  bound = q_bound(loop, before, max_alpha)
   over = finite & (jnp.abs(metrics["q_mean"]) > bound)
   taken = ~before.learning_stopped  # False only with stop_diverged
   flags = {"q_bound": bound, "nonfinite_update": taken & ~finite, "q_over_bound_update": taken & over}

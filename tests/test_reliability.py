@@ -655,6 +655,30 @@ def test_q_growing_past_the_reward_scale_bound_is_counted_while_finite():
     assert float(states.max_abs_reward[m]) == stored.max() > 0
 
 
+def test_values_learnt_under_a_larger_temperature_are_not_flagged_after_it_falls():
+  # As a sparse task's seeds before their first reward do: the temperature fell from 1 to 5e-5
+  # while the critic's values, learnt under it, are still about 4.5 (seen on Sparse HalfCheetah,
+  # gym v2, 2026-12-22: q_bound 4.5 at q_mean 4.5 after 50k steps). The bound takes the largest
+  # temperature so far, 100 x (0 + 1 x 6) / (1 - 0.99) = 60,000; the current one would give
+  # 100 x 3e-4 / 0.01 = 3 and flag a finite Q that is not growing.
+  from mqes_jax.train import _checked_step, init_state, make_loop
+
+  loop = make_loop(CFG)[0]
+  state = jax.jit(lambda k: init_state(loop, k))(jax.random.key(0))
+  gamma, size = float(state.learning.gamma), abs(loop.target_entropy)
+  metrics = lambda alpha, q: {"critic_loss": jnp.float32(1.0), "actor_loss": jnp.float32(0.0),
+                              "alpha": jnp.float32(alpha), "q_mean": jnp.float32(q)}
+  state = state.replace(max_abs_reward=jnp.float32(0.0))
+  after, m = _checked_step(loop, state, state, metrics(1.0, 4.5))  # the first gradient step
+  assert float(after.max_alpha) == 1.0 and not bool(m["q_over_bound_update"])
+  after, m = _checked_step(loop, after, after, metrics(5e-5, 4.5))  # much later
+  assert float(m["q_bound"]) == pytest.approx(CFG.q_bound_factor * size / (1 - gamma))
+  assert not bool(m["q_over_bound_update"]) and float(after.max_alpha) == 1.0
+  # growth without bound is still flagged: past 100x the largest return the rewards allow
+  _, m = _checked_step(loop, after, after, metrics(5e-5, 2 * float(m["q_bound"])))
+  assert bool(m["q_over_bound_update"])
+
+
 def test_a_checkpoint_without_the_divergence_fields_restores_them_as_zeros(tmp_path, monkeypatch):
   # written before SeedState had max_abs_reward and learning_stopped: it resumes
   _, states = _member_states(CFG)
