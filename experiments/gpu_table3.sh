@@ -2,6 +2,7 @@
 # Table 3 cells on one GPU (device tool): one sweep process per task set and group of algorithms, all at once.
 #
 #   bash experiments/gpu_table3.sh "TASKS TASKS ..." ["GROUP GROUP ..."]   (each TASKS comma separated,
+#        or TASKS:GROUP, that set with its own group of algorithms;
 #        its tasks' programs run one after another; TASKS sets apart, e.g. "sparse_hopper
 #        walker2d,sparse_walker2d", run as processes at once, for use with MPS=1. Each GROUP is a
 #        comma-separated list of algorithms run as one program with --share-programs; default
@@ -26,7 +27,10 @@
 #
 # Results are those of `mqes-jax sweep`. An MJX step at a few environments is a long chain of small
 # kernels; without MPS several processes take turns on the card (nvidia-smi at 100%), so N
-# processes each run about N times slower than one alone (results/gpu-attempts/README.md). Runs write under .table3_work/ (git-ignored: checkpoints hold the replay
+# processes each run about N times slower than one alone (results/gpu-attempts/README.md). Each
+# process writes its own run folder, .table3_work/<TASKS>-<GROUP>/ (a sweep's folder is written by
+# one process at a time); `mqes-jax report` of the unpacked archive finds the cells in all of them.
+# .table3_work/ is git-ignored: checkpoints hold the replay
 # buffer, far too big to return). A warm device keeps that folder between calls, so a call made
 # within its idle window resumes the cells from their last checkpoint; a fresh machine starts them
 # again. The small files (config.json, metrics.csv, summary.json, the sweep's report) and each
@@ -55,7 +59,7 @@ pack() {  # the small files as one archive, replaced atomically (a cut call retu
   # Results at any size (the ant pair's metrics.csv, 40 members x 500 epochs, is over 4 MB; it
   # compresses about 2.5x); only logs are capped.
   (cd "$work" && find . \( \( -name metrics.csv -o -name config.json \
-    -o -name summary.json -o -path './report/*' \) -type f -print0 \) -o \( -path './logs/*' -type f \
+    -o -name summary.json -o -path '*/report/*' \) -type f -print0 \) -o \( -path './logs/*' -type f \
     -size -4M -print0 \) | tar czf "$OUT/table3.tgz.part" --null -T - \
     && mv -f "$OUT/table3.tgz.part" "$OUT/table3.tgz")
   local size; size=$(stat -c %s "$OUT/table3.tgz" 2>/dev/null || echo 0)
@@ -71,7 +75,7 @@ packer_pid=$!
 # A warm machine keeps checkpoints of unfinished cells only until it is given back: name them, so
 # a call for other tasks does not leave one behind unawares.
 note_unfinished() {
-  for ck in "$work"/*/*/checkpoints; do
+  for ck in "$work"/*/*/*/checkpoints; do
     [ -d "$ck" ] || continue; run=${ck%/checkpoints}
     [ -e "$run/summary.json" ] || echo "NOTE: $1: ${run#$work/} (rerun its task to resume it)" | tee -a "$logs/card.txt"
   done
@@ -79,13 +83,16 @@ note_unfinished() {
 note_unfinished "unfinished, checkpointed"
 pids=()
 left=$(( deadline - ($(date +%s) - start) ))
-for tasks in $tasksets; do for a in $groups; do
+for spec in $tasksets; do
+  tasks=${spec%%:*}; set_groups=$groups
+  [ "$spec" != "$tasks" ] && set_groups=${spec#*:}  # TASKS:ALGOS, that set's own group
+  for a in $set_groups; do
   (
     s=$(date +%s)
     # --stop-after: the sweep stops itself, checkpointed, after the last chunk that fits; timeout
     # is the fallback if a chunk overruns.
     timeout --signal=TERM "$left" python3 -m mqes_jax.cli sweep "${SWEEP_FILE:-experiments/table3_gym.toml}" --tasks "$tasks" \
-      --algos "$a" --share-programs --seeds "$seeds" --out "$work" --no-progress $settings \
+      --algos "$a" --share-programs --seeds "$seeds" --out "$work/${tasks//,/_}-${a//,/_}" --no-progress $settings \
       --stop-after $(( left - 15 )) \
       --checkpoint-every "$checkpoint_s" >> "$logs/${tasks//,/_}-${a//,/_}.log" 2>&1
     echo "$tasks $a rc=$? wall_s=$(( $(date +%s) - s ))" | tee -a "$logs/walls.txt"
