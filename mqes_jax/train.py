@@ -448,7 +448,7 @@ def _checked_step(loop: Loop, before: SeedState, after: SeedState, metrics: dict
   ``stop_diverged``, the step is not applied once the member has diverged, at this step or before
   (its metrics are then those of the parameters it stopped with)."""
   finite = functools.reduce(jnp.logical_and, [jnp.isfinite(metrics[k]) for k in DIVERGENCE_METRICS])
-  max_alpha = jnp.maximum(before.max_alpha, metrics["alpha"])
+  max_alpha = jnp.fmax(before.max_alpha, metrics["alpha"])  # a NaN temperature is not kept
   after = after.replace(max_alpha=max_alpha)
   bound = q_bound(loop, before, max_alpha)
   over = finite & (jnp.abs(metrics["q_mean"]) > bound)
