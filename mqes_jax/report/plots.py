@@ -3,6 +3,7 @@ imported only when a plot is drawn)."""
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -76,7 +77,9 @@ def plot_task(task: str, cells: list[Cell], results: dict[str, dict], path: Path
   counts = sorted({len(c.seeds) for c in cells if c.seeds}) or [0]
   n_text = f"{counts[0]}" if len(counts) == 1 else f"{counts[0]}–{counts[-1]}"
   name = paper_results.paper_task_name(task)
-  ax.set_title(f"{task}{f' (paper: {name})' if name else ''}: mean ± 1 std over {n_text} seed(s)")
+  # a task label with its settings is long: wrapped, so that the figure does not clip it
+  title = f"{task}{f' (paper: {name})' if name else ''}: mean ± 1 std over {n_text} seed(s)"
+  ax.set_title(textwrap.fill(title, 80), fontsize=10)
   ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: _steps_text(int(x)) if x >= 0 else ""))
   ax.set_xlabel("env steps (per seed)")
   ax.set_ylabel("eval return")
