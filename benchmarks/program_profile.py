@@ -18,7 +18,6 @@ it back).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import datetime
 import gzip
 import json
@@ -32,12 +31,17 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from benchmarks.table3_projection import DEFAULT_SWEEP, _host, card_name
+from benchmarks.table3_projection import DEFAULT_SWEEP, card_name, compile_program
 from mqes_jax.atomic_files import atomic_write_text
-from mqes_jax.members import grid_members, member_inputs
-from mqes_jax.runner import member_program, to_host
+from mqes_jax.runner import to_host
 from mqes_jax.sweep import load_sweep
 from mqes_jax.train import evaluation_due
+
+
+def file_stem(cell) -> str:
+  """A program's name as a file name: ``gym_hopper+gym_sparse_hopper/sac+dsac`` ->
+  ``gym_hopper_gym_sparse_hopper_sac_dsac``."""
+  return cell.name.replace("/", "_").replace("+", "_")
 
 
 def busy_ns(intervals: list[tuple[float, float]]) -> float:
@@ -92,12 +96,7 @@ def summarise_trace(path: str, iterations: int, top: int = 25) -> dict:
 def profile_program(cell, epochs: int, out: Path, python_tracer: bool = False, log=print) -> dict:
   """Compiles ``cell``'s program for chunks of ``epochs`` epochs, runs it into training, and
   traces one chunk with no evaluation in it."""
-  config = dataclasses.replace(cell.config, epochs_per_chunk=epochs)
-  members = grid_members(config, cell.grid)
-  program = member_program(config, cell.grid, len(members), log=log)
-  states = program.init(*member_inputs(config, members))
-  compiled = program.chunk.lower(states, jnp.int32(0)).compile()
-  host = _host(program.trainer)
+  config, members, _, states, compiled, host, _ = compile_program(cell, epochs, log)
   iterations = config.chunk_epochs * config.iterations_per_epoch
   first = next(f for f in range(config.warmup_epochs, config.num_epochs, epochs)
                if not any(evaluation_due(config, e) for e in range(f, f + epochs)))
@@ -113,13 +112,12 @@ def profile_program(cell, epochs: int, out: Path, python_tracer: bool = False, l
     states, metrics = compiled(states, jnp.int32(first))
     to_host(metrics)
   seconds = time.perf_counter() - t
-  pb = sorted(trace_dir.rglob("*.xplane.pb"))[-1]
-  name = cell.name.replace("/", "_").replace("+", "_")
-  with open(pb, "rb") as src, gzip.open(out / f"trace-{name}.xplane.pb.gz", "wb") as dst:
+  pb = max(trace_dir.rglob("*.xplane.pb"))
+  with open(pb, "rb") as src, gzip.open(out / f"trace-{file_stem(cell)}.xplane.pb.gz", "wb") as dst:
     shutil.copyfileobj(src, dst)
   summary = summarise_trace(str(pb), iterations)
   shutil.rmtree(trace_dir, ignore_errors=True)
-  row = {"program": cell.name, "members": len(members), "first_epoch": first, "iterations": iterations,
+  row = {"program": cell.name, "members": members, "first_epoch": first, "iterations": iterations,
          "traced_ms_per_iteration": round(1e3 * seconds / iterations, 3),
          "host_ms_per_iteration": ({k: round(1e3 * (host.host_seconds[k] - before[k]) / iterations, 3)
                                     for k in before} if host else None),
@@ -153,8 +151,7 @@ def main(argv=None) -> int:
     row |= {"card": card_name(), "device_kind": jax.devices()[0].device_kind, "date": today.isoformat(),
             "jax": jax.__version__,
             "command": "python -m benchmarks.program_profile " + " ".join(sys.argv[1:] if argv is None else argv)}
-    name = cell.name.replace("/", "_").replace("+", "_")
-    atomic_write_text(out / f"profile-{name}.json", json.dumps(row, indent=2) + "\n")
+    atomic_write_text(out / f"profile-{file_stem(cell)}.json", json.dumps(row, indent=2) + "\n")
   return 0
 
 

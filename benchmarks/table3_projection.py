@@ -34,6 +34,7 @@ import platform
 import sys
 import time
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -115,20 +116,37 @@ def run_seconds(config, warm_epoch_s: float, train_epoch_s: float, eval_s: float
           + (evaluations * eval_s if eval_s is not None else 0.0))
 
 
+class CompiledProgram(NamedTuple):
+  config: Any
+  """The cell's config, for chunks of the epochs asked for."""
+  members: int
+  trainer: Any
+  states: Any
+  """The members' initial states."""
+  compiled: Any
+  """``compiled(states, first_epoch) -> (states, metrics)``: one chunk."""
+  host: Any
+  """The ``mujoco`` backend's host side (its timers), or None."""
+  compile_s: float
+
+
+def compile_program(cell, epochs_per_chunk: int, log=print) -> CompiledProgram:
+  """``cell``'s program built as the sweep builds it, but for chunks of ``epochs_per_chunk``,
+  with its members' initial states, compiled."""
+  config = dataclasses.replace(cell.config, epochs_per_chunk=epochs_per_chunk)
+  members = grid_members(config, cell.grid)
+  t0 = time.perf_counter()
+  program = member_program(config, cell.grid, len(members), log=log)
+  states = program.init(*member_inputs(config, members))
+  compiled = program.chunk.lower(states, jnp.int32(0)).compile()
+  return CompiledProgram(config, len(members), program.trainer, states, compiled,
+                         _host(program.trainer), time.perf_counter() - t0)
+
+
 def measure_program(cell, epochs_per_chunk: int, gradient_steps: bool = False, log=print) -> dict:
   """Compiles ``cell``'s program as the sweep does (but for chunks of ``epochs_per_chunk``),
   times its chunks and projects its minutes."""
-  grid = cell.grid
-  config = dataclasses.replace(cell.config, epochs_per_chunk=epochs_per_chunk)
-  members = grid_members(config, grid)
-  n = len(members)
-  t0 = time.perf_counter()
-  program = member_program(config, grid, n, log=log)  # as the sweep builds it
-  trainer = program.trainer
-  states = program.init(*member_inputs(config, members))
-  compiled = program.chunk.lower(states, jnp.int32(0)).compile()
-  compile_s = time.perf_counter() - t0
-  host = _host(trainer)
+  config, n, trainer, states, compiled, host, compile_s = compile_program(cell, epochs_per_chunk, log)
   iterations = config.chunk_epochs * config.iterations_per_epoch
   timed = []
 

@@ -88,13 +88,13 @@ for spec in $tasksets; do
   [ "$spec" != "$tasks" ] && set_groups=${spec#*:}  # TASKS:ALGOS, that set's own group
   for a in $set_groups; do
   (
-    s=$(date +%s)
+    s=$(date +%s); name=${tasks//,/_}-${a//,/_}  # the process's run folder and log
     # --stop-after: the sweep stops itself, checkpointed, after the last chunk that fits; timeout
     # is the fallback if a chunk overruns.
     timeout --signal=TERM "$left" python3 -m mqes_jax.cli sweep "${SWEEP_FILE:-experiments/table3_gym.toml}" --tasks "$tasks" \
-      --algos "$a" --share-programs --seeds "$seeds" --out "$work/${tasks//,/_}-${a//,/_}" --no-progress $settings \
+      --algos "$a" --share-programs --seeds "$seeds" --out "$work/$name" --no-progress $settings \
       --stop-after $(( left - 15 )) \
-      --checkpoint-every "$checkpoint_s" >> "$logs/${tasks//,/_}-${a//,/_}.log" 2>&1
+      --checkpoint-every "$checkpoint_s" >> "$logs/$name.log" 2>&1
     echo "$tasks $a rc=$? wall_s=$(( $(date +%s) - s ))" | tee -a "$logs/walls.txt"
   ) &
   pids+=($!)
