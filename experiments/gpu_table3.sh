@@ -29,13 +29,17 @@
 # kernels; without MPS several processes take turns on the card (nvidia-smi at 100%), so N
 # processes each run about N times slower than one alone (results/gpu-attempts/README.md). Each
 # process writes its own run folder, .table3_work/<TASKS>-<GROUP>/ (a sweep's folder is written by
-# one process at a time); `mqes-jax report` of the unpacked archive finds the cells in all of them.
+# one process at a time); `mqes-jax report` of the unpacked archives finds the cells in all of them.
 # .table3_work/ is git-ignored: checkpoints hold the replay
 # buffer, far too big to return). A warm device keeps that folder between calls, so a call made
 # within its idle window resumes the cells from their last checkpoint; a fresh machine starts them
-# again. The small files (config.json, metrics.csv, summary.json, the sweep's report) and each
-# run's log come back as one archive, $OUT/table3.tgz (the device returns at most 8 files, 2
-# folders deep); unpack it here with `tar xzf table3.tgz -C results/table3`. The compilation cache
+# again. The small files (config.json, metrics.csv, summary.json, the sweep's report) of each
+# process this call started come back as $OUT/table3-<TASKS>-<GROUP>.tgz, one archive each (the
+# device returns files of 16 MiB at most: three Table 3 processes in one archive are more), and
+# the logs as $OUT/table3-logs.tgz, under logs/<machine's first call, UTC>-<card>/ so that calls on
+# other machines do not overwrite each other's (the device returns at most 8 files, 2 folders
+# deep). Unpack them here with `for f in table3-*.tgz; do tar xzf $f -C results/table3/table3_gym;
+# done`. The compilation cache
 # comes back as $OUT/jax_cache.tgz: `mkdir -p .jax_cache_carry && tar xzf jax_cache.tgz -C
 # .jax_cache_carry` here, and `carry: [".whl", ".jax_cache_carry"]` in later calls.
 set -u
@@ -45,8 +49,12 @@ export XLA_PYTHON_CLIENT_PREALLOCATE=false
 tasksets=$1; groups=${2:-"sac,dsac,mqes_g,mqes_q"}; seeds=${SEEDS:-10}; deadline=${DEADLINE_S:-540}
 settings=${SETTINGS:-}; checkpoint_s=${CHECKPOINT_S:-120}
 work=$PWD/.table3_work; logs=$work/logs; mkdir -p "$work" "$logs"
-nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$logs/card.txt"
-echo "XLA_FLAGS=${XLA_FLAGS:-}" >> "$logs/card.txt"
+# The machine's logs are named once, at its first call: later calls on the warm machine add to them.
+[ -e "$logs/.stamp" ] || echo "$(date -u +%Y%m%d-%H%M)-$(nvidia-smi --query-gpu=name --format=csv,noheader \
+  | head -n 1 | tr -c 'A-Za-z0-9\n' '_' | sed 's/^NVIDIA_//; s/_*$//')" > "$logs/.stamp"
+{ echo "call $(date -u '+%Y-%m-%d %H:%M') UTC: $0 $*"
+  nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
+  echo "XLA_FLAGS=${XLA_FLAGS:-}"; } | tee -a "$logs/card.txt"
 nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 15 > "$logs/gpu_util-$(date +%H%M%S).csv" 2>&1 &
 util_pid=$!
 if [ "${MPS:-0}" = 1 ]; then
@@ -55,15 +63,30 @@ if [ "${MPS:-0}" = 1 ]; then
   fi
 fi
 max_back=15000000  # bytes: the device returns files of 16 MiB at most
-pack() {  # the small files as one archive, replaced atomically (a cut call returns the last whole one)
+# This call's processes, by their run folders' names (the loop below starts one per name).
+names=(); run_tasks=(); run_algos=()
+for spec in $tasksets; do
+  tasks=${spec%%:*}; set_groups=$groups
+  [ "$spec" != "$tasks" ] && set_groups=${spec#*:}  # TASKS:ALGOS, that set's own group
+  for a in $set_groups; do names+=("${tasks//,/_}-${a//,/_}"); run_tasks+=("$tasks"); run_algos+=("$a"); done
+done
+archive() {  # archive NAME FIND-ARGS...: $OUT/table3-NAME.tgz, replaced atomically
+  local name=$1; shift
+  (cd "$work" && find "$@" | tar czf "$OUT/table3-$name.tgz.part" --null -T - \
+    --transform "s,^\./logs/,./logs/$(cat "$logs/.stamp")/," \
+    && mv -f "$OUT/table3-$name.tgz.part" "$OUT/table3-$name.tgz")
+  local size; size=$(stat -c %s "$OUT/table3-$name.tgz" 2>/dev/null || echo 0)
+  [ "$size" -lt "$max_back" ] || echo "WARNING: table3-$name.tgz is $size bytes; the device returns files of 16 MiB at most" >&2
+}
+pack() {  # the small files of each of this call's processes, and the logs (a cut call returns the last whole ones)
   # Results at any size (the ant pair's metrics.csv, 40 members x 500 epochs, is over 4 MB; it
   # compresses about 2.5x); only logs are capped.
-  (cd "$work" && find . \( \( -name metrics.csv -o -name config.json \
-    -o -name summary.json -o -path '*/report/*' \) -type f -print0 \) -o \( -path './logs/*' -type f \
-    -size -4M -print0 \) | tar czf "$OUT/table3.tgz.part" --null -T - \
-    && mv -f "$OUT/table3.tgz.part" "$OUT/table3.tgz")
-  local size; size=$(stat -c %s "$OUT/table3.tgz" 2>/dev/null || echo 0)
-  [ "$size" -lt "$max_back" ] || echo "WARNING: table3.tgz is $size bytes; the device returns files of 16 MiB at most" >&2
+  local name
+  for name in "${names[@]}"; do
+    [ -d "$work/$name" ] && archive "$name" "./$name" \( -name metrics.csv -o -name config.json \
+      -o -name summary.json -o -path '*/report/*' \) -type f -print0
+  done
+  archive logs ./logs -type f -size -4M ! -name .stamp -print0
 }
 # The packer is the archive's only writer: at the end it is told to pack once more and stop.
 rm -f "$work/.runs_done"
@@ -83,12 +106,9 @@ note_unfinished() {
 note_unfinished "unfinished, checkpointed"
 pids=()
 left=$(( deadline - ($(date +%s) - start) ))
-for spec in $tasksets; do
-  tasks=${spec%%:*}; set_groups=$groups
-  [ "$spec" != "$tasks" ] && set_groups=${spec#*:}  # TASKS:ALGOS, that set's own group
-  for a in $set_groups; do
+for i in "${!names[@]}"; do
   (
-    s=$(date +%s); name=${tasks//,/_}-${a//,/_}  # the process's run folder and log
+    s=$(date +%s); name=${names[$i]}; tasks=${run_tasks[$i]}; a=${run_algos[$i]}
     # --stop-after: the sweep stops itself, checkpointed, after the last chunk that fits; timeout
     # is the fallback if a chunk overruns.
     timeout --signal=TERM "$left" python3 -m mqes_jax.cli sweep "${SWEEP_FILE:-experiments/table3_gym.toml}" --tasks "$tasks" \
@@ -98,7 +118,7 @@ for spec in $tasksets; do
     echo "$tasks $a rc=$? wall_s=$(( $(date +%s) - s ))" | tee -a "$logs/walls.txt"
   ) &
   pids+=($!)
-done; done
+done
 wait "${pids[@]}"  # the sweeps only: a bare `wait` would also wait for the nvidia-smi logger
 kill $util_pid 2>/dev/null  # (already gone if nvidia-smi could not run)
 [ "${MPS:-0}" = 1 ] && mps_stop
@@ -114,4 +134,4 @@ if (cd "$JAX_COMPILATION_CACHE_DIR" && tar czf "$OUT/jax_cache.tgz.part" .) \
 else
   rm -f "$OUT/jax_cache.tgz.part"; echo "NOTE: no compilation cache returned (none written, or $max_back bytes or more)" >&2
 fi
-ls -la "$OUT/table3.tgz"; tail -n 3 "$logs"/*.log
+ls -la "$OUT"/table3-*.tgz; tail -n 3 "$logs"/*.log
