@@ -35,11 +35,14 @@
 # within its idle window resumes the cells from their last checkpoint; a fresh machine starts them
 # again. The small files (config.json, metrics.csv, summary.json, the sweep's report) of each
 # process this call started come back as $OUT/table3-<TASKS>-<GROUP>.tgz, one archive each (the
-# device returns files of 16 MiB at most: three Table 3 processes in one archive are more), and
-# the logs as $OUT/table3-logs.tgz, under logs/<machine's first call, UTC>-<card>/ so that calls on
-# other machines do not overwrite each other's (the device returns at most 8 files, 2 folders
-# deep). Unpack them here with `for f in table3-*.tgz; do tar xzf $f -C results/table3/table3_gym;
-# done`. The compilation cache
+# device returns files of 16 MiB at most: three Table 3 processes in one archive are more; an
+# archive of RETURN_LIMIT_BYTES (15000000) or more comes back in pieces, table3-<...>.tgz.0, .1,
+# ..., that `cat` joins), and the logs as $OUT/table3-logs.tgz, under logs/<machine's first call,
+# UTC>-<card>/ so that calls on other machines do not overwrite each other's (the device returns
+# at most 8 files, 2 folders deep). Unpack them here with
+#   for f in table3-*.tgz; do tar xzf $f -C results/table3/table3_gym; done
+#   for f in table3-*.tgz.0; do [ -e "$f" ] && cat "${f%.0}".[0-9] | tar xzf - -C results/table3/table3_gym; done
+# The compilation cache
 # comes back as $OUT/jax_cache.tgz: `mkdir -p .jax_cache_carry && tar xzf jax_cache.tgz -C
 # .jax_cache_carry` here, and `carry: [".whl", ".jax_cache_carry"]` in later calls.
 set -u
@@ -62,7 +65,7 @@ if [ "${MPS:-0}" = 1 ]; then
   else echo "MPS did not start or could not serve a process ($logs/mps_start.txt): running without it" | tee -a "$logs/card.txt"; MPS=0
   fi
 fi
-max_back=15000000  # bytes: the device returns files of 16 MiB at most
+max_back=${RETURN_LIMIT_BYTES:-15000000}  # the device returns files of 16 MiB at most
 # This call's processes, by their run folders' names (the loop below starts one per name).
 names=(); run_tasks=(); run_algos=()
 for spec in $tasksets; do
@@ -70,13 +73,19 @@ for spec in $tasksets; do
   [ "$spec" != "$tasks" ] && set_groups=${spec#*:}  # TASKS:ALGOS, that set's own group
   for a in $set_groups; do names+=("${tasks//,/_}-${a//,/_}"); run_tasks+=("$tasks"); run_algos+=("$a"); done
 done
-archive() {  # archive NAME FIND-ARGS...: $OUT/table3-NAME.tgz, replaced atomically
+archive() {  # archive NAME FIND-ARGS...: $OUT/table3-NAME.tgz, replaced atomically, or in pieces
   local name=$1; shift
-  (cd "$work" && find "$@" | tar czf "$OUT/table3-$name.tgz.part" --null -T - \
-    --transform "s,^\./logs/,./logs/$(cat "$logs/.stamp")/," \
-    && mv -f "$OUT/table3-$name.tgz.part" "$OUT/table3-$name.tgz")
-  local size; size=$(stat -c %s "$OUT/table3-$name.tgz" 2>/dev/null || echo 0)
-  [ "$size" -lt "$max_back" ] || echo "WARNING: table3-$name.tgz is $size bytes; the device returns files of 16 MiB at most" >&2
+  local dest="$OUT/table3-$name.tgz"
+  (cd "$work" && find "$@" | tar czf "$dest.part" --null -T - \
+    --transform "s,^\./logs/,./logs/$(cat "$logs/.stamp")/,") || return
+  if [ "$(stat -c %s "$dest.part")" -lt "$max_back" ]; then
+    mv -f "$dest.part" "$dest"; rm -f "$dest".[0-9]
+  else  # too big to come back whole: pieces .0, .1, ... that `cat` joins again
+    split -b "$max_back" -d -a 1 "$dest.part" "$dest.part." && rm -f "$dest.part" || return
+    local piece; for piece in "$dest".part.[0-9]; do mv -f "$piece" "$dest.${piece##*.}"; done
+    rm -f "$dest"
+    echo "NOTE: table3-$name.tgz is $max_back bytes or more: it comes back in pieces, table3-$name.tgz.0, .1, ..." >&2
+  fi
 }
 pack() {  # the small files of each of this call's processes, and the logs (a cut call returns the last whole ones)
   # Results at any size (the ant pair's metrics.csv, 40 members x 500 epochs, is over 4 MB; it

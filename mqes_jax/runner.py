@@ -106,7 +106,13 @@ def over_devices(fn, mesh: jax.sharding.Mesh, in_specs, out_specs):
 
 
 def metrics_rows(metrics: dict[str, np.ndarray], members: Sequence[dict], first_epoch: int) -> list[dict]:
-  """One row per seed per epoch; epochs without an evaluation are kept (eval_return empty)."""
+  """One row per seed per epoch; epochs without an evaluation are kept (eval_return empty).
+
+  A float32 metric is kept to 9 significant digits, which name each float32 value exactly (a
+  float32 read back from them is the value itself), so rows read back from metrics.csv equal these
+  and the file is about 30% smaller than at float64's 17 digits (small enough for a Table 3
+  program's metrics to come back from a device).
+  """
   num_epochs, num_seeds = np.asarray(metrics["env_steps"]).shape
   rows = []
   for e in range(num_epochs):
@@ -114,9 +120,13 @@ def metrics_rows(metrics: dict[str, np.ndarray], members: Sequence[dict], first_
       row = {**members[s], "epoch": first_epoch + e + 1}
       for k, v in metrics.items():
         x = np.asarray(v)[e, s]
-        row[k] = int(x) if np.issubdtype(x.dtype, np.integer) else float(x)
+        row[k] = int(x) if np.issubdtype(x.dtype, np.integer) else _float_cell(x)
       rows.append(row)
   return rows
+
+
+def _float_cell(x: np.generic) -> float:
+  return float(f"{x:.9g}") if x.dtype.itemsize <= 4 else float(x)  # 9 digits name a float32
 
 
 def rows_to_csv(rows: list[dict]) -> str:

@@ -38,6 +38,7 @@ done
 cell="$out/${tasks//,/+}/algos"
 mkdir -p "$cell/checkpoints" "$out/report"
 echo "step,eval_return" > "$cell/metrics.csv"
+[ -n "${FAKE_METRICS_BYTES:-}" ] && head -c "$FAKE_METRICS_BYTES" /dev/urandom | base64 >> "$cell/metrics.csv"
 echo '{}' > "$cell/config.json"; echo '{}' > "$cell/summary.json"
 head -c 100000 /dev/zero > "$cell/checkpoints/replay_buffer"
 echo "# report" > "$out/report/results.md"
@@ -62,12 +63,12 @@ def device_copy(tmp_path):
   return root, fakes
 
 
-def _call(root, fakes, out, tasksets):
+def _call(root, fakes, out, tasksets, **env_vars):
   """One device call: $OUT emptied first, as the device does."""
   shutil.rmtree(out, ignore_errors=True)
   out.mkdir()
   env = dict(os.environ, PATH=f"{fakes}:{os.environ['PATH']}", OUT=str(out), PACK_S="1",
-             DEADLINE_S="60")
+             DEADLINE_S="60", **env_vars)
   env.pop("MPS", None)
   r = subprocess.run(["bash", "experiments/gpu_table3.sh", tasksets], cwd=root, env=env,
                      capture_output=True, text=True, timeout=120)
@@ -107,3 +108,24 @@ def test_a_later_call_on_the_warm_machine_returns_only_its_own_processes(device_
   assert [c.split(": ", 1)[1] for c in calls] == [
       "experiments/gpu_table3.sh gym_a", "experiments/gpu_table3.sh gym_d"]
   assert "gym_a-sac_dsac_mqes_g_mqes_q.log" in {n.split("/")[3] for n in second["table3-logs.tgz"]}
+
+
+def test_an_archive_too_big_to_come_back_whole_comes_back_in_pieces_that_join(device_copy,
+                                                                             tmp_path):
+  root, fakes = device_copy
+  out = tmp_path / "out"
+  limit = 20_000
+  archives = _call(root, fakes, out, "gym_a", RETURN_LIMIT_BYTES=str(limit),
+                   FAKE_METRICS_BYTES="50000")  # random, so about 50 kB compressed
+  name = "table3-gym_a-sac_dsac_mqes_g_mqes_q.tgz"
+  assert name not in archives and "table3-logs.tgz" in archives
+  pieces = sorted(out.glob(name + ".*"))
+  assert [p.name for p in pieces] == [f"{name}.{i}" for i in range(len(pieces))]
+  assert len(pieces) >= 3 and all(p.stat().st_size <= limit for p in pieces)
+  assert not list(out.glob("*.part*"))
+  joined = tmp_path / "joined.tgz"
+  joined.write_bytes(b"".join(p.read_bytes() for p in pieces))
+  with tarfile.open(joined) as tar:
+    member = "./gym_a-sac_dsac_mqes_g_mqes_q/gym_a/algos/metrics.csv"
+    back = tar.extractfile(member).read()
+  assert back == (root / ".table3_work" / member).read_bytes()

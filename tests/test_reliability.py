@@ -12,6 +12,7 @@ import math
 import signal
 import subprocess
 import sys
+import tempfile
 import textwrap
 import time
 import types
@@ -33,7 +34,7 @@ from mqes_jax.envs import task_names, task_spec
 from mqes_jax.errors import UserError
 from mqes_jax.exploration import ExplorationSettings
 from mqes_jax.ranges import field_ranges
-from mqes_jax.runner import RunResult, grid_members, rows_to_csv, train_run
+from mqes_jax.runner import RunResult, _read_rows, grid_members, metrics_rows, rows_to_csv, train_run
 
 # As tests/test_sweep.py's CFG, so that the two files share compiled programs in the cache.
 CFG = TrainConfig(task="point_mass", algo="sac", steps=900, warmup_steps=200, hidden_sizes=(16, 16),
@@ -695,6 +696,27 @@ def test_a_checkpoint_without_the_divergence_fields_restores_them_as_zeros(tmp_p
   np.testing.assert_array_equal(restored.max_abs_reward, np.zeros(CFG.seeds))
   np.testing.assert_array_equal(restored.learning_stopped, np.zeros(CFG.seeds, bool))
   jax.tree.map(np.testing.assert_array_equal, older(restored), older(states))  # all the rest
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.floats(width=32, allow_nan=False), min_size=1, max_size=20))
+def test_metrics_csv_gives_back_every_float32_and_the_rows_it_came_from(values):
+  """metrics.csv's 9-digit floats: each float32 read back is the value itself (any magnitude,
+  subnormals and infinities too), and a resumed run's rows read from the file equal the rows
+  written, so its later rewrites are the same bytes."""
+  q = np.asarray(values, np.float32)[None]  # one epoch, a member per value
+  metrics = {"env_steps": np.full(q.shape, 100, np.int32), "q_mean": q}
+  rows = metrics_rows(metrics, [{"seed": i} for i in range(q.shape[1])], first_epoch=0)
+  with tempfile.TemporaryDirectory() as folder:
+    path = Path(folder) / "metrics.csv"
+    path.write_text(rows_to_csv(rows))
+    back = _read_rows(path, last_epoch=1)
+    assert rows_to_csv(back) == path.read_text()
+    cells = [r["q_mean"] for r in csv.DictReader(io.StringIO(path.read_text()))]
+  assert all(float(c) == float(f"{float(c):.9g}") for c in cells)  # 9 digits, not float64's 17
+  assert [{k: r[k] for k in rows[0]} for r in back] == rows  # (the file adds empty eval columns)
+  np.testing.assert_array_equal(np.float32([r["q_mean"] for r in back]).view(np.int32),
+                                q[0].view(np.int32))
 
 
 @pytest.mark.slow
