@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The peers' speed rows on a GPU host (device tool; carry .whl, which holds .whl/peers/: SBX,
-# Stable-Baselines3 and what they need beyond the device's own PyTorch and JAX):
+# Stable-Baselines3 and what they need beyond the device's own PyTorch and JAX: `bash
+# benchmarks/device_wheels.sh peers`):
 #
 #   bash benchmarks/gpu_peers.sh [more arguments for `python -m benchmarks.peers speed`]
 #
