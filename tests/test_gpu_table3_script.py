@@ -70,8 +70,8 @@ def _call(root, fakes, out, tasksets, **env_vars):
   env = dict(os.environ, PATH=f"{fakes}:{os.environ['PATH']}", OUT=str(out), PACK_S="1",
              DEADLINE_S="60", **env_vars)
   env.pop("MPS", None)
-  r = subprocess.run(["bash", "experiments/gpu_table3.sh", tasksets], cwd=root, env=env,
-                     capture_output=True, text=True, timeout=120)
+  r = subprocess.run(["bash", "experiments/gpu_table3.sh", tasksets], check=False, cwd=root,
+                     env=env, capture_output=True, text=True, timeout=120)
   assert r.returncode == 0, r.stdout + r.stderr
   return {p.name: sorted(m.name for m in tarfile.open(p).getmembers() if m.isfile())
           for p in out.glob("table3-*.tgz")}

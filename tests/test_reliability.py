@@ -34,7 +34,14 @@ from mqes_jax.envs import task_names, task_spec
 from mqes_jax.errors import UserError
 from mqes_jax.exploration import ExplorationSettings
 from mqes_jax.ranges import field_ranges
-from mqes_jax.runner import RunResult, _read_rows, grid_members, metrics_rows, rows_to_csv, train_run
+from mqes_jax.runner import (
+  RunResult,
+  _read_rows,
+  grid_members,
+  metrics_rows,
+  rows_to_csv,
+  train_run,
+)
 
 # As tests/test_sweep.py's CFG, so that the two files share compiled programs in the cache.
 CFG = TrainConfig(task="point_mass", algo="sac", steps=900, warmup_steps=200, hidden_sizes=(16, 16),
