@@ -15,8 +15,10 @@
 #        SETTINGS ("": extra settings for every run, e.g. "--set overlap_evaluation=true", which
 #        steps evaluation alongside training (the same numbers in about half the sequential steps;
 #        worth it on MJX, not on the mujoco backend, where every simulation costs host time)),
-#        CHECKPOINT_S (120; each run also stops itself, checkpointed, 15 s before the deadline after
-#        its last chunk that fits), MPS (1: start NVIDIA's multi-process service first, so the
+#        CHECKPOINT_S (600: none within a call; each run stops itself, checkpointed, 15 s before
+#        the deadline after its last chunk that, with that checkpoint, fits; a Humanoid program's
+#        replay buffer is 34 GB, 40 members x 300k transitions x 2,860 B, and each checkpoint of
+#        it writes most of that), MPS (1: start NVIDIA's multi-process service first, so the
 #        processes' small kernels can run at once instead of taking turns (on an H200 for the
 #        environment step, benchmarks/results/gpu-concurrency-h200-20261220/, and for two Table 3
 #        programs, results/table3/README.md); if the service does not start or a jax process cannot
@@ -50,14 +52,14 @@ start=$(date +%s)
 source benchmarks/device_setup.sh || exit 1
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 tasksets=$1; groups=${2:-"sac,dsac,mqes_g,mqes_q"}; seeds=${SEEDS:-10}; deadline=${DEADLINE_S:-540}
-settings=${SETTINGS:-}; checkpoint_s=${CHECKPOINT_S:-120}
+settings=${SETTINGS:-}; checkpoint_s=${CHECKPOINT_S:-600}
 work=$PWD/.table3_work; logs=$work/logs; mkdir -p "$work" "$logs"
 # The machine's logs are named once, at its first call: later calls on the warm machine add to them.
 [ -e "$logs/.stamp" ] || echo "$(date -u +%Y%m%d-%H%M)-$(nvidia-smi --query-gpu=name --format=csv,noheader \
   | head -n 1 | tr -c 'A-Za-z0-9\n' '_' | sed 's/^NVIDIA_//; s/_*$//')" > "$logs/.stamp"
 { echo "call $(date -u '+%Y-%m-%d %H:%M') UTC: $0 $*"
   nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
-  echo "XLA_FLAGS=${XLA_FLAGS:-}"; } | tee -a "$logs/card.txt"
+  echo "XLA_FLAGS=${XLA_FLAGS:-}"; df -h "$work" | tail -n 1; } | tee -a "$logs/card.txt"
 nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 15 > "$logs/gpu_util-$(date +%H%M%S).csv" 2>&1 &
 util_pid=$!
 if [ "${MPS:-0}" = 1 ]; then
@@ -76,8 +78,10 @@ done
 archive() {  # archive NAME FIND-ARGS...: $OUT/table3-NAME.tgz, replaced atomically, or in pieces
   local name=$1; shift
   local dest="$OUT/table3-$name.tgz"
-  (cd "$work" && find "$@" | tar czf "$dest.part" --null -T - \
-    --transform "s,^\./logs/,./logs/$(cat "$logs/.stamp")/,") || return
+  # tar's status 1: a file grew while it was read (metrics.csv is appended to; readers drop a
+  # torn last line)
+  (cd "$work" || exit 2; find "$@" | tar czf "$dest.part" --warning=no-file-changed --null -T - \
+    --transform "s,^\./logs/,./logs/$(cat "$logs/.stamp")/,"; [ $? -le 1 ]) || return
   if [ "$(stat -c %s "$dest.part")" -lt "$max_back" ]; then
     mv -f "$dest.part" "$dest"; rm -f "$dest".[0-9]
   else  # too big to come back whole: pieces .0, .1, ... that `cat` joins again
@@ -132,6 +136,9 @@ wait "${pids[@]}"  # the sweeps only: a bare `wait` would also wait for the nvid
 kill $util_pid 2>/dev/null  # (already gone if nvidia-smi could not run)
 [ "${MPS:-0}" = 1 ] && mps_stop
 echo "total wall_s=$(( $(date +%s) - start ))" | tee -a "$logs/walls.txt"
+# What the checkpoints left on the disk (checkpoints of large programs are tens of GB)
+{ echo "end of call: $(df -h "$work" | tail -n 1)"
+  du -sh "$work"/*/*/*/checkpoints 2>/dev/null; } | tee -a "$logs/card.txt"
 # Said at the end too (and packed), so a cell stopped at the deadline is not taken for finished.
 note_unfinished "still unfinished after this call, checkpointed"
 touch "$work/.runs_done"; wait "$packer_pid"

@@ -1,4 +1,5 @@
-"""Atomic file writes: a reader (or a resumed sweep) sees the old file or the new one, never half.
+"""Atomic file writes: a reader (or a resumed sweep) sees the old file or the new one, never half;
+and synced appends, for a file that grows (metrics.csv), whose readers drop a torn last line.
 
 Kept free of JAX so the report and the CLI's fast paths can import it.
 """
@@ -35,6 +36,15 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
 def atomic_write_text(path: Path | str, text: str) -> None:
   with atomic_path(path) as tmp:
     tmp.write_text(text)
+
+
+def append_synced(path: Path | str, text: str) -> None:
+  """Appends ``text`` to ``path`` in one write and syncs it to the disk. A kill mid-write can leave
+  a torn last line: readers of an appended file must drop a line that is not whole."""
+  with open(path, "a") as f:
+    f.write(text)
+    f.flush()
+    os.fsync(f.fileno())
 
 
 def remove_stale_temporaries(folder: Path | str) -> None:

@@ -4,11 +4,13 @@ Layout: ``RUN_DIR/checkpoints/<epochs done>/{state,params,digest}`` through an o
 ``CheckpointManager``. ``state`` is the vmapped ``SeedState`` (actor, critics, targets, optimiser
 states, temperature, replay buffer, environment state, keys, counters); ``params`` holds only
 actor and critic parameters, for ``load_params``; ``digest`` a checksum of every array of both.
+A finished run keeps one checkpoint, its last epoch's, of params alone (it is not resumed).
 Typed PRNG keys are stored as their raw ``key_data`` and re-wrapped on restore.
 
-Damage is survivable: the two newest checkpoints are kept, and orbax writes each to a temporary
+Damage is survivable: the two newest checkpoints are kept (the older deleted just before the next
+is written, so the disk holds two at most), and orbax writes each to a temporary
 directory that it renames when complete, so a kill or a full disk mid-write leaves the previous
-ones intact (``remove_unfinished`` removes the temporary when the run restarts). On resume, a
+one intact (``remove_unfinished`` removes the temporary when the run restarts). On resume, a
 checkpoint that cannot be read, or whose arrays differ from their digest (a flipped byte reads
 back without any error from TensorStore), is named in one line and set aside, and the previous
 one is used (``restore_newest_readable``). What orbax, asyncio and TensorStore log meanwhile (a
@@ -131,19 +133,38 @@ def digest(flat: dict[str, jax.Array]) -> dict[str, int]:
   return {k: int(np.asarray(v.addressable_data(0))) for k, v in _digests(flat).items()}
 
 
-def save(run_dir, epochs_done: int, states) -> None:
-  """Saves the vmapped states after ``epochs_done`` epochs; blocks until the write is complete."""
-  state, params = keys_to_data(states), keys_to_data(acting_params(states))
+def save(run_dir, epochs_done: int, states, final: bool = False) -> None:
+  """Saves the vmapped states after ``epochs_done`` epochs; blocks until the write is complete.
+
+  The checkpoints older than the newest are deleted first, so the disk holds at most ``KEEP``
+  (the newest complete one and the one being written): a state is mostly its replay buffer, tens
+  of GB for a large program. final: the run's last epoch; only the acting params are written (a
+  finished run is not resumed, so its replay buffer is not kept), for ``restore_acting_params``.
+  """
+  params = keys_to_data(acting_params(states))
+  items = {"params": ocp.args.StandardSave(params)}
+  digests = {"params": digest(params)}
+  if not final:
+    state = keys_to_data(states)
+    items["state"] = ocp.args.StandardSave(state)
+    digests["state"] = digest(state)
   with _manager(run_dir) as manager:
-    manager.save(
-        epochs_done,
-        args=ocp.args.Composite(
-            state=ocp.args.StandardSave(state),
-            params=ocp.args.StandardSave(params),
-            digest=ocp.args.JsonSave({"state": digest(state), "params": digest(params)}),
-        ),
-    )
+    for old in sorted(manager.all_steps())[:-(KEEP - 1) or None]:
+      manager.delete(old)
+    manager.save(epochs_done, args=ocp.args.Composite(**items, digest=ocp.args.JsonSave(digests)))
     manager.wait_until_finished()
+
+
+def keep_only_newest(run_dir) -> None:
+  """Deletes every checkpoint but the newest (a finished run's: its final params)."""
+  with _manager(run_dir) as manager:
+    for old in sorted(manager.all_steps())[:-1]:
+      manager.delete(old)
+
+
+def holds_state(run_dir, epoch: int) -> bool:
+  """False for a finished run's final checkpoint, which holds only the acting params."""
+  return (Path(run_dir) / "checkpoints" / str(epoch) / "state").exists()
 
 
 def all_epochs(run_dir) -> list[int]:
@@ -318,6 +339,13 @@ def restore_newest_readable(run_dir, like_states, log: Callable[[str], None] = p
   ``RUN_DIR/.unreadable-checkpoints`` (new checkpoints must not rank below a broken one). When none
   can be read, raises ``UserError`` saying how to start afresh."""
   epochs = sorted(all_epochs(run_dir), reverse=True)
+  if epochs and not holds_state(run_dir, epochs[0]) and len(epochs) > 1:
+    # a final checkpoint whose run stopped before its summary: its last chunk is run again
+    log(f"checkpoint {Path(run_dir) / 'checkpoints' / str(epochs[0])} holds only the final "
+        f"params (the run stopped before writing its summary); resuming from epoch {epochs[1]}")
+    with _manager(run_dir) as manager:
+      manager.delete(epochs[0])
+    epochs = epochs[1:]
   if not epochs:
     raise FileNotFoundError(f"no checkpoint under {run_dir}/checkpoints")
   details, reasons = _log_path(run_dir), []

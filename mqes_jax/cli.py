@@ -13,7 +13,7 @@ import typing
 from collections.abc import Sequence
 from typing import Any
 
-from mqes_jax.run_folder import CHECKPOINT_EVERY_S
+from mqes_jax.run_folder import CHECKPOINT_EVERY_S, CHECKPOINT_HELP
 
 DEFAULT_OUT = "runs/default"
 
@@ -129,8 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "OUT/.replaced/N (without it, a run with other settings is refused)")
   train.add_argument("--no-progress", action="store_true", help="no progress bar")
   train.add_argument("--checkpoint-every", type=float, default=CHECKPOINT_EVERY_S, metavar="SECONDS",
-                     help="seconds between checkpoints (0: after every chunk of epochs; default: "
-                          f"{CHECKPOINT_EVERY_S:g}); the run's end is always checkpointed")
+                     help=CHECKPOINT_HELP)
 
   import importlib
 

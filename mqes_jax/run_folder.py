@@ -29,6 +29,11 @@ PARAMS_SPEC = "params_spec.json"
 """The shapes of a run's acting params (``acting.params_spec``): loading them builds no environment."""
 CHECKPOINT_EVERY_S = 300.0
 """Seconds between a run's checkpoints unless told otherwise (``--checkpoint-every``)."""
+CHECKPOINT_HELP = (f"seconds between checkpoints of the training state (0: after every chunk of "
+                   f"epochs; otherwise also at least 9 times the last one's write, so that they "
+                   f"take at most a tenth of the run; default: {CHECKPOINT_EVERY_S:g}); a run "
+                   f"stopped early is checkpointed where it stopped, a finished one keeps its "
+                   f"final params")
 RUN_FILES = ("config.json", PARAMS_SPEC, "metrics.csv", "summary.json", "checkpoints")
 """What a run writes; a folder holding any of them without a config.json is not taken over."""
 

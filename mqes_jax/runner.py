@@ -25,7 +25,7 @@ import numpy as np
 
 from mqes_jax import replay_buffer, run_folder
 from mqes_jax.acting import params_spec
-from mqes_jax.atomic_files import atomic_write_text, remove_stale_temporaries
+from mqes_jax.atomic_files import append_synced, atomic_write_text, remove_stale_temporaries
 from mqes_jax.config import TrainConfig
 from mqes_jax.envs import task_backend
 from mqes_jax.envs.physics import threads_per_shard
@@ -129,13 +129,16 @@ def _float_cell(x: np.generic) -> float:
   return float(f"{x:.9g}") if x.dtype.itemsize <= 4 else float(x)  # 9 digits name a float32
 
 
-def rows_to_csv(rows: list[dict]) -> str:
+def rows_to_csv(rows: list[dict], header: bool = True) -> str:
+  """metrics.csv's text of ``rows`` (columns: LEADING_COLUMNS, then the rest by name; NaN empty).
+  header=False: the lines that append these rows to a file begun with rows of the same keys."""
   if not rows:
     return ""
   columns = list(LEADING_COLUMNS) + sorted(k for k in rows[0] if k not in LEADING_COLUMNS)
   out = io.StringIO()
   writer = csv.DictWriter(out, fieldnames=columns, lineterminator="\n")
-  writer.writeheader()
+  if header:
+    writer.writeheader()
   for r in rows:
     writer.writerow({k: ("" if isinstance(r.get(k), float) and np.isnan(r[k]) else r.get(k)) for k in columns})
   return out.getvalue()
@@ -333,15 +336,27 @@ def _parse_cell(text: str):
 
 
 def _read_rows(path: Path, last_epoch: int) -> list[dict]:
+  """metrics.csv's rows up to ``last_epoch``; a torn last line (a kill mid-append: fewer cells than
+  the header names, so its epoch is cut too or it lies past every checkpoint) is dropped."""
   if not path.exists():
     return []
   rows = []
-  with open(path) as f:
+  with open(path, newline="") as f:
     for r in csv.DictReader(f):
-      if int(r["epoch"]) > last_epoch:
+      if None in r.values() or None in r or int(r["epoch"]) > last_epoch:
         continue
       rows.append({k: _parse_cell(v) for k, v in r.items()})
   return rows
+
+
+def _write_metrics(path: Path, new_rows: list[dict], begun: bool) -> None:
+  """Adds a chunk's rows to metrics.csv: appended to a file begun by this process (one synced
+  write, so the file grows in proportion to the run, not its square), or, as the first write of a
+  process, the whole file atomically with its header."""
+  if begun:
+    append_synced(path, rows_to_csv(new_rows, header=False))
+  else:
+    atomic_write_text(path, rows_to_csv(new_rows))
 
 
 def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = True, log=print,
@@ -349,7 +364,7 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
               max_chunks: int | None = None, grid: Sequence[dict] | None = None,
               stop_at: float | None = None, overwrite: bool = False) -> RunResult:
   """Trains ``config.seeds`` seeds of one configuration as one program; writes to ``out_dir``:
-  config.json, metrics.csv (rewritten atomically after each chunk), orbax checkpoints, summary.json.
+  config.json, metrics.csv (each chunk's rows appended, synced), orbax checkpoints, summary.json.
 
   The folder is this run's alone: a second process writing it is refused (``run_folder.lock``),
   and so is a folder holding a run with other settings (``UserError`` naming each difference).
@@ -358,7 +373,9 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
   False: start afresh, as ``overwrite``.
   overwrite: start afresh: the run files the folder holds (this run's or another's) are moved
   aside to ``out_dir/.replaced/N`` first.
-  checkpoint_every_s: seconds between checkpoints (None: only at the end; 0: after every chunk).
+  checkpoint_every_s: seconds between checkpoints of the state (None: only where the run stops
+    before its end; 0: after every chunk; otherwise also at least 9 times the last one's write,
+    ``SAVE_SHARE``). A finished run keeps one checkpoint, of its final params (for load_params).
   devices: the seed axis is sharded over these (default: all visible devices).
   max_chunks: stop after this many chunks (for tests of interruption).
   stop_at: a wall-clock deadline (``time.time()``): the run stops, checkpointed, after the last
@@ -392,6 +409,30 @@ def train_run(config: TrainConfig, out_dir: str | os.PathLike, progress: bool = 
       multihost_utils.sync_global_devices(f"run folder {out} ready")
     return _train_in_folder(config, out, members, grid, progress, log, checkpoint_every_s, devices,
                             max_chunks, stop_at)
+
+
+SAVE_SHARE = 0.1
+"""Periodic checkpoints take at most this share of a run's time: one is due only once the time
+since the last is at least checkpoint_every_s and (1 / SAVE_SHARE - 1) times that save's."""
+
+
+@dataclasses.dataclass
+class _SaveTimes:
+  """How long this process's checkpoint writes (and its resume's read) took, to price the next.
+
+  A state is mostly its replay buffer, whose filled part grows with the epochs done, so a save is
+  priced at the most seconds per epoch done that one has taken so far (a bound from above while
+  the buffer fills; fixed costs make it generous early on)."""
+
+  last_s: float = 0.0
+  per_epoch_s: float = 0.0
+
+  def record(self, seconds: float, epoch: int) -> None:
+    self.last_s = seconds
+    self.per_epoch_s = max(self.per_epoch_s, seconds / max(epoch, 1))
+
+  def predict(self, epoch: int) -> float:
+    return self.per_epoch_s * epoch
 
 
 def _chunk_line(config: TrainConfig, epoch: int, chunk_s: float) -> str:
@@ -459,11 +500,16 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
 
   inputs = member_inputs(config, members)
   first_epoch, rows = 0, []
+  save_times = _SaveTimes()
   if checkpoint.latest_epoch(out):
     like = jax.eval_shape(init, *inputs)
+    t_read = time.perf_counter()
     states, first_epoch = checkpoint.restore_newest_readable(out, like, log)
     states = jax.device_put(states, seed_sharding(mesh))
+    save_times.record(time.perf_counter() - t_read, first_epoch)  # a save writes what this read
     rows = _read_rows(out / "metrics.csv", first_epoch)
+    if jax.process_index() == 0:  # without the rows past the checkpoint, which are run again
+      atomic_write_text(out / "metrics.csv", rows_to_csv(rows))
     log(f"resuming {out} from epoch {first_epoch}")
   else:
     states = init(*inputs)
@@ -490,8 +536,12 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
   warned = {member_key(e, members[0]) for e in diverged_members(rows, members)}
   chunk_s = 0.0  # the longest chunk so far: the next one is assumed to take as long
   while epoch < config.num_epochs and (max_chunks is None or chunks_run < max_chunks):
-    if stop_at is not None and agreed(time.time() + chunk_s > stop_at):
-      log(f"stopping at epoch {epoch}: the next chunk (~{chunk_s:.0f}s) would end past the deadline")
+    # a chunk that does not end the run is followed, at the deadline, by a checkpoint of the state
+    next_epoch = epoch + chunk_epochs
+    save_s = save_times.predict(next_epoch) if next_epoch < config.num_epochs else 0.0
+    if stop_at is not None and agreed(time.time() + chunk_s + save_s > stop_at):
+      log(f"stopping at epoch {epoch}: the next chunk (~{chunk_s:.0f}s) and the checkpoint after "
+          f"it (~{save_s:.0f}s) would end past the deadline")
       break
     t_chunk = time.perf_counter()
     states, metrics = compiled(states, jnp.int32(epoch))
@@ -501,26 +551,33 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
     if not progress:  # logs (e.g. a device run's) keep the time of one sequential step, chunk by chunk
       log(_chunk_line(config, epoch, this_chunk_s))
     new_rows = metrics_rows(metrics, members, epoch)
+    file_begun = bool(rows)  # by the resume above or this process's earlier chunks
     rows.extend(new_rows)
     for entry in diverged_members(new_rows, members):
       if member_key(entry, members[0]) not in warned:
         warned.add(member_key(entry, members[0]))
         log(divergence_warning(entry))
     if jax.process_index() == 0:
-      atomic_write_text(out / "metrics.csv", rows_to_csv(rows))
+      _write_metrics(out / "metrics.csv", new_rows, file_begun)
     chunks_run += 1
     steps_run += chunk_epochs * config.steps_per_epoch
     epoch += chunk_epochs
     last_eval = metrics["eval_return"][-1]
     bar.update(epoch * config.steps_per_epoch, float(np.nanmean(last_eval)) if np.isfinite(last_eval).any() else None,
                this_chunk_s)
-    due = checkpoint_every_s is not None and time.perf_counter() - last_save >= checkpoint_every_s
+    since = time.perf_counter() - last_save
+    due = checkpoint_every_s is not None and since >= checkpoint_every_s and (
+        checkpoint_every_s == 0 or since >= (1 / SAVE_SHARE - 1) * save_times.last_s)
     # Under a deadline, also keep the end of warm-up: the first learning chunk, far slower than the
     # warm-up ones, cannot be predicted from them and may be cut.
     due = agreed(due or (stop_at is not None and epoch - chunk_epochs < config.warmup_epochs <= epoch))
-    if epoch >= config.num_epochs or due:
+    if epoch >= config.num_epochs:
+      checkpoint.save(out, epoch, states, final=True)
+    elif due:
+      t_save = time.perf_counter()
       checkpoint.save(out, epoch, states)
       last_save = time.perf_counter()
+      save_times.record(last_save - t_save, epoch)
   jax.block_until_ready(states)
   run_s = time.perf_counter() - t_run
   bar.close()
@@ -556,5 +613,6 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
         + "; ".join(member_name({k: e[k] for k in members[0]}) for e in summary["diverged"]))
   if jax.process_index() == 0:
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+  checkpoint.keep_only_newest(out)  # finished: the last states are not resumed from
   return RunResult(summary=summary, states=states, rows=rows, trainer=trainer, compile_s=compile_s,
                    epoch=epoch, epochs_run=epoch - first_epoch)

@@ -280,7 +280,7 @@ def add_arguments(parser) -> None:
   parser.add_argument("--tasks", default=None, help="comma-separated subset of tasks")
   parser.add_argument("--algos", default=None, help="comma-separated subset of algorithms")
   parser.add_argument("--checkpoint-every", type=float, default=run_folder.CHECKPOINT_EVERY_S,
-                      help="seconds between checkpoints")
+                      help=run_folder.CHECKPOINT_HELP)
   parser.add_argument("--share-programs", action="store_true",
                       help="run all algorithms of a task as members of one program "
                            "(as the file's share_programs = true)")

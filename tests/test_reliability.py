@@ -705,6 +705,92 @@ def test_a_checkpoint_without_the_divergence_fields_restores_them_as_zeros(tmp_p
   jax.tree.map(np.testing.assert_array_equal, older(restored), older(states))  # all the rest
 
 
+def test_a_checkpoint_is_written_beside_one_older_at_most_and_a_finished_run_keeps_its_final_params(
+    tmp_path, monkeypatch):
+  """The disk holds at most KEEP checkpoints, the one being written included (a large program's
+  states are tens of GB each); a finished run keeps one, of params alone, which load_params reads."""
+  import orbax.checkpoint as ocp
+
+  on_disk_at_save = []
+  real_save = ocp.CheckpointManager.save
+
+  def save(manager, step, *args, **kwargs):
+    on_disk_at_save.append(sorted(manager.all_steps()))
+    return real_save(manager, step, *args, **kwargs)
+
+  monkeypatch.setattr(ocp.CheckpointManager, "save", save)
+  result = train_run(CFG, tmp_path, progress=False, checkpoint_every_s=0)
+  assert on_disk_at_save == [[], [3], [6]]  # epochs 3 and 6: states; 9: the final params
+  assert checkpoint.all_epochs(tmp_path) == [CFG.num_epochs]
+  assert not checkpoint.holds_state(tmp_path, CFG.num_epochs)
+  final = checkpoint.acting_params(result.states)
+  jax.tree.map(np.testing.assert_array_equal, checkpoint.restore_acting_params(tmp_path, final),
+               final)
+
+
+class _FakeClock:
+  """The runner's clock, advanced only by what a test says takes time."""
+
+  def __init__(self):
+    self.now = 1_000.0
+
+  def time(self):
+    return self.now
+
+  perf_counter = time
+
+
+def test_a_run_under_a_deadline_stops_early_enough_for_its_last_checkpoint_to_be_written(
+    tmp_path, monkeypatch):
+  """A state's checkpoint grows with the replay buffer and may take minutes: the run stops when
+  the next chunk and the save after it would end past the deadline, not the chunk alone."""
+  import mqes_jax.runner as runner_module
+
+  clock = _FakeClock()
+  monkeypatch.setattr(runner_module, "time", clock)
+  real_save = checkpoint.save
+
+  def slow_save(run_dir, epoch, states, final=False):  # 1 s per epoch of buffer; chunks take none
+    real_save(run_dir, epoch, states, final=final)
+    clock.now += 0.0 if final else 1.0 * epoch
+
+  monkeypatch.setattr(checkpoint, "save", slow_save)
+  stop_at = clock.now + 7.0
+  result = train_run(CFG, tmp_path, progress=False, checkpoint_every_s=None, stop_at=stop_at)
+  # warm-up ends in the first chunk: its checkpoint (epoch 3) took 3 s; the next chunk's would
+  # take about 6, past the deadline, so the run stops at epoch 3, checkpointed
+  assert result.summary is None and result.epoch == 3 and clock.now <= stop_at
+  assert checkpoint.all_epochs(tmp_path) == [3]
+
+
+def test_periodic_checkpoints_take_at_most_a_tenth_of_the_run(tmp_path, monkeypatch):
+  import mqes_jax.runner as runner_module
+
+  clock = _FakeClock()
+  monkeypatch.setattr(runner_module, "time", clock)
+  saves = []
+  real_save = checkpoint.save
+
+  def timed(run_dir, epoch, states, final=False):  # a save takes 2 s, a chunk 5 s
+    real_save(run_dir, epoch, states, final=final)
+    if not final:
+      saves.append(epoch)
+      clock.now += 2.0
+
+  real_chunk = runner_module.metrics_rows
+
+  def chunk_rows(*args, **kwargs):  # called once per chunk, right after it ran
+    clock.now += 5.0
+    return real_chunk(*args, **kwargs)
+
+  monkeypatch.setattr(checkpoint, "save", timed)
+  monkeypatch.setattr(runner_module, "metrics_rows", chunk_rows)
+  train_run(dataclasses.replace(CFG, steps=2700), tmp_path, progress=False, checkpoint_every_s=1.0)
+  # due after 1 s, but only once 9 x 2 = 18 s have passed since the last save ended: the first
+  # chunk's end, then the fifth's (20 s later); 7 saves without the share
+  assert saves == [3, 15]
+
+
 @settings(max_examples=50, deadline=None)
 @given(st.lists(st.floats(width=32, allow_nan=False), min_size=1, max_size=20))
 def test_metrics_csv_gives_back_every_float32_and_the_rows_it_came_from(values):

@@ -40,6 +40,52 @@ def test_resume_equals_uninterrupted_bit_exact(uninterrupted, tmp_path):
 
 
 @pytest.mark.slow
+def test_a_run_killed_mid_append_resumes_to_the_uninterrupted_metrics(uninterrupted, tmp_path):
+  # metrics.csv grows by appends: a kill can leave rows past the newest checkpoint (their chunk
+  # is run again) and a torn last line. Neither may survive the resume.
+  train_run(CFG, tmp_path, progress=False, max_chunks=1, checkpoint_every_s=0)
+  whole = (uninterrupted / "metrics.csv").read_text().splitlines(keepends=True)
+  done = len((tmp_path / "metrics.csv").read_text().splitlines())
+  past = whole[done:done + CFG.seeds * CFG.epochs_per_chunk]  # the next chunk's rows
+  nxt = whole[done + len(past)]
+  torn = nxt[:nxt.index(",") + 1]  # cut before its epoch: a seed and nothing else
+  with open(tmp_path / "metrics.csv", "a") as f:
+    f.write("".join(past) + torn)
+  train_run(CFG, tmp_path, progress=False)
+  assert (tmp_path / "metrics.csv").read_text() == "".join(whole)
+
+
+@pytest.mark.slow
+def test_a_run_killed_after_its_final_params_and_before_its_summary_runs_its_last_chunk_again(
+    uninterrupted, tmp_path, monkeypatch):
+  # The final checkpoint holds params only; a run that stopped right after it (no summary.json)
+  # resumes from the state before it and ends as the uninterrupted run did.
+  import mqes_jax.runner as runner_module
+  from mqes_jax import checkpoint
+
+  real_write = runner_module.atomic_write_text
+
+  def killed_at_summary(path, text):
+    if Path(path).name == "summary.json":
+      raise KeyboardInterrupt
+    real_write(path, text)
+
+  monkeypatch.setattr(runner_module, "atomic_write_text", killed_at_summary)
+  with pytest.raises(KeyboardInterrupt):
+    train_run(CFG, tmp_path, progress=False, checkpoint_every_s=0)
+  monkeypatch.undo()
+  last = CFG.num_epochs - CFG.epochs_per_chunk
+  assert checkpoint.all_epochs(tmp_path) == [last, CFG.num_epochs]
+  said = []
+  resumed = train_run(CFG, tmp_path, progress=False, log=said.append)
+  [note] = [line for line in said if "holds only the final params" in line]
+  assert note.endswith(f"resuming from epoch {last}")
+  assert resumed.epochs_run == CFG.epochs_per_chunk
+  assert (tmp_path / "metrics.csv").read_text() == (uninterrupted / "metrics.csv").read_text()
+  assert checkpoint.all_epochs(tmp_path) == [CFG.num_epochs]
+
+
+@pytest.mark.slow
 def test_sharded_over_four_devices_equals_one_device(uninterrupted, tmp_path):
   assert jax.device_count() == 4, "tests/conftest.py simulates 4 host devices"
   one = train_run(CFG, tmp_path, progress=False, devices=jax.devices()[:1])

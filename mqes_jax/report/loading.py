@@ -160,7 +160,8 @@ def _read_metrics(path: Path) -> tuple[list[str], list[dict]]:
   try:
     with open(path, newline="") as f:
       reader = csv.DictReader(f)
-      rows = list(reader)
+      # a torn last line (a run killed mid-append) has fewer cells than the header: not a row
+      rows = [r for r in reader if None not in r.values() and None not in r]
       return list(reader.fieldnames or []), rows
   except OSError:
     return [], []
