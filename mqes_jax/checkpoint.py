@@ -7,10 +7,10 @@ actor and critic parameters, for ``load_params``; ``digest`` a checksum of every
 A finished run keeps one checkpoint, its last epoch's, of params alone (it is not resumed).
 Typed PRNG keys are stored as their raw ``key_data`` and re-wrapped on restore.
 
-Damage is survivable: the two newest checkpoints are kept (the older deleted just before the next
-is written, so the disk holds two at most), and orbax writes each to a temporary
+Damage is survivable: the two newest checkpoints are kept, and orbax writes each to a temporary
 directory that it renames when complete, so a kill or a full disk mid-write leaves the previous
-one intact (``remove_unfinished`` removes the temporary when the run restarts). On resume, a
+ones intact (where the disk could not hold a third, the older is deleted before the write, and the
+newest is left) (``remove_unfinished`` removes the temporary when the run restarts). On resume, a
 checkpoint that cannot be read, or whose arrays differ from their digest (a flipped byte reads
 back without any error from TensorStore), is named in one line and set aside, and the previous
 one is used (``restore_newest_readable``). What orbax, asyncio and TensorStore log meanwhile (a
@@ -133,13 +133,13 @@ def digest(flat: dict[str, jax.Array]) -> dict[str, int]:
   return {k: int(np.asarray(v.addressable_data(0))) for k, v in _digests(flat).items()}
 
 
-def save(run_dir, epochs_done: int, states, final: bool = False) -> None:
+def save(run_dir, epochs_done: int, states, final: bool = False, make_room: bool = False) -> None:
   """Saves the vmapped states after ``epochs_done`` epochs; blocks until the write is complete.
 
-  The checkpoints older than the newest are deleted first, so the disk holds at most ``KEEP``
-  (the newest complete one and the one being written): a state is mostly its replay buffer, tens
-  of GB for a large program. final: the run's last epoch; only the acting params are written (a
-  finished run is not resumed, so its replay buffer is not kept), for ``restore_acting_params``.
+  final: the run's last epoch; only the acting params are written (a finished run is not resumed,
+  so its replay buffer is not kept), for ``restore_acting_params``. make_room: delete the
+  checkpoints older than the newest first, so that the disk holds ``KEEP`` at most, the one being
+  written included (``short_of_room`` says when; all processes must pass the same).
   """
   params = keys_to_data(acting_params(states))
   items = {"params": ocp.args.StandardSave(params)}
@@ -149,10 +149,28 @@ def save(run_dir, epochs_done: int, states, final: bool = False) -> None:
     items["state"] = ocp.args.StandardSave(state)
     digests["state"] = digest(state)
   with _manager(run_dir) as manager:
-    for old in sorted(manager.all_steps())[:-(KEEP - 1) or None]:
-      manager.delete(old)
+    if make_room:
+      for old in sorted(manager.all_steps())[:-(KEEP - 1) or None]:
+        manager.delete(old)
     manager.save(epochs_done, args=ocp.args.Composite(**items, digest=ocp.args.JsonSave(digests)))
     manager.wait_until_finished()
+
+
+def _free_bytes(path) -> int:
+  return shutil.disk_usage(path).free
+
+
+def short_of_room(run_dir, epochs_done: int) -> bool:
+  """Whether the disk could not hold a state checkpoint at ``epochs_done`` beside the ``KEEP``
+  kept (with a quarter to spare): a state is mostly its replay buffer, tens of GB for a large
+  program, and its size on disk grows with the epochs done as the buffer fills, so the next is
+  priced as the newest, scaled by the epochs."""
+  epochs = all_epochs(run_dir)
+  if len(epochs) < KEEP:
+    return False
+  newest = Path(run_dir) / "checkpoints" / str(epochs[-1])
+  size = sum(f.stat().st_size for f in newest.rglob("*") if f.is_file())
+  return _free_bytes(run_dir) < 1.25 * size * epochs_done / max(epochs[-1], 1)
 
 
 def keep_only_newest(run_dir) -> None:

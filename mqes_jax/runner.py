@@ -507,10 +507,11 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
     states, first_epoch = checkpoint.restore_newest_readable(out, like, log)
     states = jax.device_put(states, seed_sharding(mesh))
     save_times.record(time.perf_counter() - t_read, first_epoch)  # a save writes what this read
+    read_s = save_times.last_s
     rows = _read_rows(out / "metrics.csv", first_epoch)
     if jax.process_index() == 0:  # without the rows past the checkpoint, which are run again
       atomic_write_text(out / "metrics.csv", rows_to_csv(rows))
-    log(f"resuming {out} from epoch {first_epoch}")
+    log(f"resuming {out} from epoch {first_epoch} (its checkpoint read in {read_s:.1f}s)")
   else:
     states = init(*inputs)
     if jax.process_index() == 0:
@@ -548,8 +549,7 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
     metrics = to_host(metrics)
     this_chunk_s = time.perf_counter() - t_chunk
     chunk_s = max(chunk_s, this_chunk_s)
-    if not progress:  # logs (e.g. a device run's) keep the time of one sequential step, chunk by chunk
-      log(_chunk_line(config, epoch, this_chunk_s))
+    chunk_line = _chunk_line(config, epoch, this_chunk_s)
     new_rows = metrics_rows(metrics, members, epoch)
     file_begun = bool(rows)  # by the resume above or this process's earlier chunks
     rows.extend(new_rows)
@@ -575,15 +575,18 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
       checkpoint.save(out, epoch, states, final=True)
     elif due:
       t_save = time.perf_counter()
-      checkpoint.save(out, epoch, states)
+      checkpoint.save(out, epoch, states, make_room=agreed(checkpoint.short_of_room(out, epoch)))
       last_save = time.perf_counter()
       save_times.record(last_save - t_save, epoch)
+      chunk_line += f"; checkpoint {save_times.last_s:.1f}s"
+    if not progress:  # logs (e.g. a device run's) keep the time of one sequential step, chunk by chunk
+      log(chunk_line)
   jax.block_until_ready(states)
   run_s = time.perf_counter() - t_run
   bar.close()
   if epoch < config.num_epochs:  # stopped on purpose (max_chunks, stop_at): keep the newest state
     if checkpoint.latest_epoch(out) != epoch:
-      checkpoint.save(out, epoch, states)
+      checkpoint.save(out, epoch, states, make_room=agreed(checkpoint.short_of_room(out, epoch)))
     return RunResult(summary=None, states=states, rows=rows, trainer=trainer, compile_s=compile_s,
                      epoch=epoch, epochs_run=epoch - first_epoch)
 

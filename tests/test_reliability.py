@@ -399,6 +399,18 @@ def uninterrupted(tmp_path_factory):
   return out
 
 
+CFG_12 = dataclasses.replace(CFG, steps=1200)
+"""12 epochs: its checkpoint at epoch 9 holds a state (a run's last holds params only)."""
+CFG_12_FLAGS = [("1200" if f == "900" else f) for f in CFG_FLAGS]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted_12(tmp_path_factory):
+  out = tmp_path_factory.mktemp("full_12")
+  train_run(CFG_12, out, progress=False)
+  return out
+
+
 def _data_file(run: Path, epoch: int) -> Path:
   files = [p for p in (run / "checkpoints" / str(epoch) / "state").rglob("*")
            if p.is_file() and p.parent.name == "d"]
@@ -437,7 +449,7 @@ def test_damaged_newest_checkpoint_falls_back_to_the_previous_one(damage, uninte
                           f"{tmp_path / checkpoint.RECOVERY_LOG}")
   if damage == "digest":
     assert "checksum" in said[0], said[0]
-  assert f"resuming {tmp_path} from epoch 3" in logs
+  assert any(line.startswith(f"resuming {tmp_path} from epoch 3 (") for line in logs)
   assert second.summary is not None
   assert (tmp_path / "metrics.csv").read_text() == (uninterrupted / "metrics.csv").read_text()
   assert (tmp_path / checkpoint.UNREADABLE / "6").is_dir()  # set aside, not deleted
@@ -557,10 +569,10 @@ def _scramble(run: Path, epoch: int) -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("point", ["folder created", "arrays written", "before the rename",
                                    "oldest half deleted"])
-def test_a_killed_write_and_a_damaged_checkpoint_resume_in_a_few_lines(point, uninterrupted,
+def test_a_killed_write_and_a_damaged_checkpoint_resume_in_a_few_lines(point, uninterrupted_12,
                                                                        tmp_path, subprocess_env):
   env = subprocess_env(devices=4)  # as this process: the same programs, the same results
-  argv = [sys.executable, "-c", _KILLED_IN_SAVE, json.dumps(CFG.to_dict()), str(tmp_path), point]
+  argv = [sys.executable, "-c", _KILLED_IN_SAVE, json.dumps(CFG_12.to_dict()), str(tmp_path), point]
   killed = subprocess.run(argv, capture_output=True, text=True, timeout=600, check=False, env=env)
   assert killed.returncode == -signal.SIGKILL, killed.stderr[-3000:]
   left = sorted(p.name for p in (tmp_path / "checkpoints").iterdir())
@@ -569,7 +581,7 @@ def test_a_killed_write_and_a_damaged_checkpoint_resume_in_a_few_lines(point, un
   newest = 9 if point == "oldest half deleted" else 6
   _scramble(tmp_path, newest)
 
-  done = _mqes("train", *CFG_FLAGS, "--out", str(tmp_path), "--no-progress", env=env)
+  done = _mqes("train", *CFG_12_FLAGS, "--out", str(tmp_path), "--no-progress", env=env)
   assert done.returncode == 0, done.stderr[-3000:]
   lines = [l for l in (done.stderr + done.stdout).splitlines() if not l.startswith("epochs ")]
   assert len(lines) <= 10 and "Traceback" not in done.stderr, lines  # besides the progress lines
@@ -578,14 +590,14 @@ def test_a_killed_write_and_a_damaged_checkpoint_resume_in_a_few_lines(point, un
                                                      f"{newest} cannot be read (")
   assert damaged[0].endswith(f"trying the previous one (epoch {newest - 3}); details in "
                              f"{tmp_path / checkpoint.RECOVERY_LOG}")
-  assert f"resuming {tmp_path} from epoch {newest - 3}" in lines
+  assert any(line.startswith(f"resuming {tmp_path} from epoch {newest - 3} (") for line in lines)
   assert any(l.startswith("removed 1 unfinished checkpoint write") for l in lines) == (
       unfinished in left)
   assert "Traceback" in (tmp_path / checkpoint.RECOVERY_LOG).read_text()  # the details
   with open(tmp_path / "metrics.csv") as f:
     epochs = [(int(r["seed"]), int(r["epoch"])) for r in csv.DictReader(f)]
-  assert sorted(epochs) == sorted(set(epochs)) == [(s, e) for s in range(4) for e in range(1, 10)]
-  assert (tmp_path / "metrics.csv").read_text() == (uninterrupted / "metrics.csv").read_text()
+  assert sorted(epochs) == sorted(set(epochs)) == [(s, e) for s in range(4) for e in range(1, 13)]
+  assert (tmp_path / "metrics.csv").read_text() == (uninterrupted_12 / "metrics.csv").read_text()
   assert not any(checkpoint.UNFINISHED_MARK in p.name for p in (tmp_path / "checkpoints").iterdir())
 
 
@@ -705,10 +717,12 @@ def test_a_checkpoint_without_the_divergence_fields_restores_them_as_zeros(tmp_p
   jax.tree.map(np.testing.assert_array_equal, older(restored), older(states))  # all the rest
 
 
-def test_a_checkpoint_is_written_beside_one_older_at_most_and_a_finished_run_keeps_its_final_params(
-    tmp_path, monkeypatch):
-  """The disk holds at most KEEP checkpoints, the one being written included (a large program's
-  states are tens of GB each); a finished run keeps one, of params alone, which load_params reads."""
+@pytest.mark.parametrize("disk", ["ample", "short"])
+def test_a_short_disk_holds_two_checkpoints_at_most_and_a_finished_run_keeps_its_final_params(
+    disk, tmp_path, monkeypatch):
+  """Where the disk could not hold a third checkpoint (a large program's states are tens of GB
+  each), the older kept one is deleted before the next is written; a finished run keeps one
+  checkpoint, of params alone, which load_params reads."""
   import orbax.checkpoint as ocp
 
   on_disk_at_save = []
@@ -719,10 +733,13 @@ def test_a_checkpoint_is_written_beside_one_older_at_most_and_a_finished_run_kee
     return real_save(manager, step, *args, **kwargs)
 
   monkeypatch.setattr(ocp.CheckpointManager, "save", save)
-  result = train_run(CFG, tmp_path, progress=False, checkpoint_every_s=0)
-  assert on_disk_at_save == [[], [3], [6]]  # epochs 3 and 6: states; 9: the final params
-  assert checkpoint.all_epochs(tmp_path) == [CFG.num_epochs]
-  assert not checkpoint.holds_state(tmp_path, CFG.num_epochs)
+  monkeypatch.setattr(checkpoint, "_free_bytes", lambda path: 0 if disk == "short" else 10**15)
+  result = train_run(dataclasses.replace(CFG, steps=1200), tmp_path, progress=False,
+                     checkpoint_every_s=0)
+  # states at epochs 3, 6 and 9; at 12 the final params, written beside the last two states
+  third = [6] if disk == "short" else [3, 6]
+  assert on_disk_at_save == [[], [3], third, [6, 9]]
+  assert checkpoint.all_epochs(tmp_path) == [12] and not checkpoint.holds_state(tmp_path, 12)
   final = checkpoint.acting_params(result.states)
   jax.tree.map(np.testing.assert_array_equal, checkpoint.restore_acting_params(tmp_path, final),
                final)
@@ -750,8 +767,8 @@ def test_a_run_under_a_deadline_stops_early_enough_for_its_last_checkpoint_to_be
   monkeypatch.setattr(runner_module, "time", clock)
   real_save = checkpoint.save
 
-  def slow_save(run_dir, epoch, states, final=False):  # 1 s per epoch of buffer; chunks take none
-    real_save(run_dir, epoch, states, final=final)
+  def slow_save(run_dir, epoch, states, final=False, make_room=False):  # 1 s an epoch; chunks: 0
+    real_save(run_dir, epoch, states, final=final, make_room=make_room)
     clock.now += 0.0 if final else 1.0 * epoch
 
   monkeypatch.setattr(checkpoint, "save", slow_save)
@@ -771,8 +788,8 @@ def test_periodic_checkpoints_take_at_most_a_tenth_of_the_run(tmp_path, monkeypa
   saves = []
   real_save = checkpoint.save
 
-  def timed(run_dir, epoch, states, final=False):  # a save takes 2 s, a chunk 5 s
-    real_save(run_dir, epoch, states, final=final)
+  def timed(run_dir, epoch, states, final=False, make_room=False):  # a save: 2 s; a chunk: 5 s
+    real_save(run_dir, epoch, states, final=final, make_room=make_room)
     if not final:
       saves.append(epoch)
       clock.now += 2.0

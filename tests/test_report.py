@@ -384,8 +384,10 @@ def test_runner_grid_format(tmp_path):
   assert not by_label["doac beta=1"]["complete"] and "no metrics yet" in by_label["doac beta=1"]["status"]
 
 
-def test_reads_what_the_runner_writes(tmp_path):
-  """metrics.csv produced by the runner's own row/CSV functions (host side only, nothing compiled)."""
+@pytest.mark.parametrize("tail", ["", "0,12,1200,5"])  # a whole file; one torn by a kill mid-append
+def test_reads_what_the_runner_writes(tail, tmp_path):
+  """metrics.csv produced by the runner's own row/CSV functions (host side only, nothing compiled),
+  whole or with a torn last line, which is not a row."""
   from mqes_jax import runner
   from mqes_jax.config import TrainConfig
 
@@ -404,7 +406,8 @@ def test_reads_what_the_runner_writes(tmp_path):
   run = tmp_path / "run"
   run.mkdir()
   (run / "config.json").write_text(json.dumps(runner._run_record(config, grid)))
-  (run / "metrics.csv").write_text(runner.rows_to_csv(runner.metrics_rows(metrics, members, 0)))
+  (run / "metrics.csv").write_text(runner.rows_to_csv(runner.metrics_rows(metrics, members, 0))
+                                   + tail)
   result = rp.report(tmp_path, last_epochs=3, bootstrap=100, plots=False)
   by_label = {r["label"]: r for r in result["cells"]}
   assert sorted(by_label) == ["mqes_g exploration_ratio=0.4", "mqes_g exploration_ratio=1.2"]
