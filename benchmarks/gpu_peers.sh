@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The peers' speed rows on a GPU host (device tool; carry .whl, which holds .whl/peers/: SBX,
+# The peers' speed rows on a GPU host (device tool; carry .whl and .whl-peers, which holds SBX,
 # Stable-Baselines3 and what they need beyond the device's own PyTorch and JAX: `bash
 # benchmarks/device_wheels.sh peers`):
 #
@@ -12,7 +12,7 @@
 set -u
 source benchmarks/device_setup.sh || exit 1
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site \
-  .whl/peers/*.whl || exit 1
+  .whl-peers/*.whl || exit 1
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 out=$OUT/peers; mkdir -p "$out"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee -a "$out/log.txt"

@@ -44,6 +44,8 @@
 # at most 8 files, 2 folders deep). Unpack them here with
 #   for f in table3-*.tgz; do tar xzf $f -C results/table3/table3_gym; done
 #   for f in table3-*.tgz.0; do [ -e "$f" ] && cat "${f%.0}".[0-9] | tar xzf - -C results/table3/table3_gym; done
+#   find results/table3/table3_gym -name metrics.csv -exec xz -9 -T0 -f {} +   (the report reads
+#   metrics.csv.xz; the checkout travels to the device, 64 MiB at most with the wheels)
 # The compilation cache
 # comes back as $OUT/jax_cache.tgz: `mkdir -p .jax_cache_carry && tar xzf jax_cache.tgz -C
 # .jax_cache_carry` here, and `carry: [".whl", ".jax_cache_carry"]` in later calls.

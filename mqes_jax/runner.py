@@ -586,7 +586,10 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
   bar.close()
   if epoch < config.num_epochs:  # stopped on purpose (max_chunks, stop_at): keep the newest state
     if checkpoint.latest_epoch(out) != epoch:
+      t_save = time.perf_counter()
       checkpoint.save(out, epoch, states, make_room=agreed(checkpoint.short_of_room(out, epoch)))
+      if not progress:
+        log(f"checkpoint at epoch {epoch}: {time.perf_counter() - t_save:.1f}s")
     return RunResult(summary=None, states=states, rows=rows, trainer=trainer, compile_s=compile_s,
                      epoch=epoch, epochs_run=epoch - first_epoch)
 

@@ -384,10 +384,14 @@ def test_runner_grid_format(tmp_path):
   assert not by_label["doac beta=1"]["complete"] and "no metrics yet" in by_label["doac beta=1"]["status"]
 
 
-@pytest.mark.parametrize("tail", ["", "0,12,1200,5"])  # a whole file; one torn by a kill mid-append
-def test_reads_what_the_runner_writes(tail, tmp_path):
+@pytest.mark.parametrize("tail,name", [("", "metrics.csv"), ("0,12,1200,5", "metrics.csv"),
+                                       ("", "metrics.csv.xz")])
+def test_reads_what_the_runner_writes(tail, name, tmp_path):
   """metrics.csv produced by the runner's own row/CSV functions (host side only, nothing compiled),
-  whole or with a torn last line, which is not a row."""
+  whole, with a torn last line (a kill mid-append), which is not a row, or xz-compressed, as
+  results kept in git are."""
+  import lzma
+
   from mqes_jax import runner
   from mqes_jax.config import TrainConfig
 
@@ -406,8 +410,11 @@ def test_reads_what_the_runner_writes(tail, tmp_path):
   run = tmp_path / "run"
   run.mkdir()
   (run / "config.json").write_text(json.dumps(runner._run_record(config, grid)))
-  (run / "metrics.csv").write_text(runner.rows_to_csv(runner.metrics_rows(metrics, members, 0))
-                                   + tail)
+  text = runner.rows_to_csv(runner.metrics_rows(metrics, members, 0)) + tail
+  if name.endswith(".xz"):
+    (run / name).write_bytes(lzma.compress(text.encode()))
+  else:
+    (run / name).write_text(text)
   result = rp.report(tmp_path, last_epochs=3, bootstrap=100, plots=False)
   by_label = {r["label"]: r for r in result["cells"]}
   assert sorted(by_label) == ["mqes_g exploration_ratio=0.4", "mqes_g exploration_ratio=1.2"]

@@ -1,8 +1,9 @@
 """``mqes-jax report RUN_DIR``: learning curves and results tables of one run or a whole sweep.
 
 Finds every run directory under RUN_DIR (a ``config.json`` with task and algo, normally beside a
-``metrics.csv``, at any depth), groups runs into cells by (task, algorithm, and whatever else
-differs between their configs), and writes, into ``RUN_DIR/report`` by default:
+``metrics.csv``, or ``metrics.csv.xz`` as results kept in git are, at any depth), groups runs into
+cells by (task, algorithm, and whatever else differs between their configs), and writes, into
+``RUN_DIR/report`` by default:
 
 * ``<task>.png``: eval return against env steps, one line per cell (mean over seeds, +-1 std band);
 * ``results.md`` / ``results.csv``: one row per task, one column group per cell: mean +- std over

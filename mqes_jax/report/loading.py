@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import lzma
 import math
 import os
 from collections.abc import Iterable
@@ -156,9 +157,15 @@ def _read_config(run: Path) -> dict | None:
   return config
 
 
-def _read_metrics(path: Path) -> tuple[list[str], list[dict]]:
+METRICS_FILES = ("metrics.csv", "metrics.csv.xz")
+"""A run's metrics as the runner writes them, or xz-compressed as results kept in git are."""
+
+
+def _read_metrics(run: Path) -> tuple[list[str], list[dict]]:
+  path = next((run / name for name in METRICS_FILES if (run / name).exists()), run / "metrics.csv")
+  opener = lzma.open if path.suffix == ".xz" else open
   try:
-    with open(path, newline="") as f:
+    with opener(path, "rt", newline="") as f:
       reader = csv.DictReader(f)
       # a torn last line (a run killed mid-append) has fewer cells than the header: not a row
       rows = [r for r in reader if None not in r.values() and None not in r]
@@ -194,7 +201,7 @@ def _run_units(run: Path, config: dict) -> list[tuple[dict, dict[Any, SeedData],
   first = int(config.get("seed", 0) or 0)
   expected = set(range(first, first + int(config.get("seeds", 1) or 1)))
 
-  columns, rows = _read_metrics(run / "metrics.csv")
+  columns, rows = _read_metrics(run)
   if "grid" in columns:  # a column of labels names the points by itself
     group_cols = ["grid"]
   else:
