@@ -94,8 +94,7 @@ archive() {  # archive NAME FIND-ARGS...: $OUT/table3-NAME.tgz, replaced atomica
   fi
 }
 pack() {  # the small files of each of this call's processes, and the logs (a cut call returns the last whole ones)
-  # Results at any size (the ant pair's metrics.csv, 40 members x 500 epochs, is over 4 MB; it
-  # compresses about 2.5x); only logs are capped.
+  # Results at any size (a large archive comes back in pieces); only logs are capped.
   local name
   for name in "${names[@]}"; do
     [ -d "$work/$name" ] && archive "$name" "./$name" \( -name metrics.csv -o -name config.json \

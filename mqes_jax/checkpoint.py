@@ -10,7 +10,7 @@ Typed PRNG keys are stored as their raw ``key_data`` and re-wrapped on restore.
 Damage is survivable: the two newest checkpoints are kept, and orbax writes each to a temporary
 directory that it renames when complete, so a kill or a full disk mid-write leaves the previous
 ones intact (where the disk could not hold a third, the older is deleted before the write, and the
-newest is left) (``remove_unfinished`` removes the temporary when the run restarts). On resume, a
+newest is left); ``remove_unfinished`` removes the temporary when the run restarts. On resume, a
 checkpoint that cannot be read, or whose arrays differ from their digest (a flipped byte reads
 back without any error from TensorStore), is named in one line and set aside, and the previous
 one is used (``restore_newest_readable``). What orbax, asyncio and TensorStore log meanwhile (a
@@ -150,8 +150,7 @@ def save(run_dir, epochs_done: int, states, final: bool = False, make_room: bool
     digests["state"] = digest(state)
   with _manager(run_dir) as manager:
     if make_room:
-      for old in sorted(manager.all_steps())[:-(KEEP - 1) or None]:
-        manager.delete(old)
+      _delete_all_but_newest(manager, KEEP - 1)
     manager.save(epochs_done, args=ocp.args.Composite(**items, digest=ocp.args.JsonSave(digests)))
     manager.wait_until_finished()
 
@@ -173,11 +172,16 @@ def short_of_room(run_dir, epochs_done: int) -> bool:
   return _free_bytes(run_dir) < 1.25 * size * epochs_done / max(epochs[-1], 1)
 
 
+def _delete_all_but_newest(manager, keep: int) -> None:
+  steps = sorted(manager.all_steps())
+  for old in steps[:max(len(steps) - keep, 0)]:
+    manager.delete(old)
+
+
 def keep_only_newest(run_dir) -> None:
   """Deletes every checkpoint but the newest (a finished run's: its final params)."""
   with _manager(run_dir) as manager:
-    for old in sorted(manager.all_steps())[:-1]:
-      manager.delete(old)
+    _delete_all_but_newest(manager, 1)
 
 
 def holds_state(run_dir, epoch: int) -> bool:

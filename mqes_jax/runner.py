@@ -507,11 +507,10 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
     states, first_epoch = checkpoint.restore_newest_readable(out, like, log)
     states = jax.device_put(states, seed_sharding(mesh))
     save_times.record(time.perf_counter() - t_read, first_epoch)  # a save writes what this read
-    read_s = save_times.last_s
     rows = _read_rows(out / "metrics.csv", first_epoch)
     if jax.process_index() == 0:  # without the rows past the checkpoint, which are run again
       atomic_write_text(out / "metrics.csv", rows_to_csv(rows))
-    log(f"resuming {out} from epoch {first_epoch} (its checkpoint read in {read_s:.1f}s)")
+    log(f"resuming {out} from epoch {first_epoch} (its checkpoint read in {save_times.last_s:.1f}s)")
   else:
     states = init(*inputs)
     if jax.process_index() == 0:
@@ -531,6 +530,13 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
   bar = Progress(config.steps, n, warmup_steps=config.warmup_epochs * config.steps_per_epoch,
                  first_steps=first_epoch * config.steps_per_epoch, enabled=progress)
   bar.start()
+  def save_state(states, epoch: int) -> float:
+    """Checkpoints the states (making room first where the disk is short); its seconds."""
+    t_save = time.perf_counter()
+    checkpoint.save(out, epoch, states, make_room=agreed(checkpoint.short_of_room(out, epoch)))
+    save_times.record(time.perf_counter() - t_save, epoch)
+    return save_times.last_s
+
   t_run, last_save = time.perf_counter(), time.perf_counter()
   steps_run, chunks_run, epoch = 0, 0, first_epoch
   # members whose divergence has been reported (before a resume too: one warning per member)
@@ -574,11 +580,8 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
     if epoch >= config.num_epochs:
       checkpoint.save(out, epoch, states, final=True)
     elif due:
-      t_save = time.perf_counter()
-      checkpoint.save(out, epoch, states, make_room=agreed(checkpoint.short_of_room(out, epoch)))
+      chunk_line += f"; checkpoint {save_state(states, epoch):.1f}s"
       last_save = time.perf_counter()
-      save_times.record(last_save - t_save, epoch)
-      chunk_line += f"; checkpoint {save_times.last_s:.1f}s"
     if not progress:  # logs (e.g. a device run's) keep the time of one sequential step, chunk by chunk
       log(chunk_line)
   jax.block_until_ready(states)
@@ -586,10 +589,9 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
   bar.close()
   if epoch < config.num_epochs:  # stopped on purpose (max_chunks, stop_at): keep the newest state
     if checkpoint.latest_epoch(out) != epoch:
-      t_save = time.perf_counter()
-      checkpoint.save(out, epoch, states, make_room=agreed(checkpoint.short_of_room(out, epoch)))
+      seconds = save_state(states, epoch)
       if not progress:
-        log(f"checkpoint at epoch {epoch}: {time.perf_counter() - t_save:.1f}s")
+        log(f"checkpoint at epoch {epoch}: {seconds:.1f}s")
     return RunResult(summary=None, states=states, rows=rows, trainer=trainer, compile_s=compile_s,
                      epoch=epoch, epochs_run=epoch - first_epoch)
 
