@@ -1,6 +1,9 @@
 """gym_version = "v2": each difference from v5 pinned by a hand-computed case, and v2 equal to v5
 wherever docs/gym_tasks.md says they agree (v5 is itself tested against Gymnasium)."""
 
+import json
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -9,7 +12,7 @@ import pytest
 
 from mqes_jax.config import TrainConfig
 from mqes_jax.envs import make_task
-from mqes_jax.envs.gym_tasks import SPECS, gym_spec
+from mqes_jax.envs.gym_tasks import PUSHER_V2_OBJECT_DENSITY, SPECS, gym_spec, gymnasium_xml
 from mqes_jax.envs.physics import Readout
 from mqes_jax.envs.sparse import PAPER_THRESHOLDS, load_thresholds, threshold
 from mqes_jax.report.loading import _task_of
@@ -109,8 +112,42 @@ def test_v2_loads_the_models_v5_changed():
   pusher = {v: make_task("gym_pusher", physics="mujoco", gym_version=v).env.model for v in ("v2", "v5")}
   obj = lambda model: model.body_mass[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "object")]
   sphere, cylinder = 4 / 3 * np.pi * 0.05**3, np.pi * 0.05**2 * 0.1  # the object's geoms' volumes
-  assert obj(pusher["v2"]) == pytest.approx(1e-5 * (sphere + cylinder))  # lighter than air
+  assert obj(pusher["v2"]) == pytest.approx(1e-5 * sphere + PUSHER_V2_OBJECT_DENSITY * cylinder)
   assert obj(pusher["v5"]) == pytest.approx(0.01 * cylinder)  # v5: denser, the sphere disabled
+
+
+def _replayed_object_error(model, episode, frame_skip):
+  """The largest distance between the object's x, y replayed on ``model`` and as recorded."""
+  data = mujoco.MjData(model)
+  mujoco.mj_resetData(model, data)
+  data.qpos[-4:-2] = episode["start"]
+  mujoco.mj_forward(model, data)
+  path = [data.xpos[model.body("object").id][:2].copy()]
+  for ctrl in episode["controls"]:
+    data.ctrl[:] = ctrl
+    for _ in range(frame_skip):
+      mujoco.mj_step(model, data)
+    path.append(data.xpos[model.body("object").id][:2].copy())
+  return float(np.max(np.linalg.norm(np.array(path) - np.array(episode["object_xy"]), axis=1)))
+
+
+def test_v2_pusher_pushes_its_object_as_mujoco_2_did():
+  """MuJoCo 2.3.7's pushes of v2's object (tests/reference/pusher_mujoco2.py), replayed control by
+  control on our v2 model: the object follows them to millimetres. v2's XML as it is (the arm
+  passes through the object on MuJoCo >= 3) and v5's model do not."""
+  record = json.loads((Path(__file__).parent / "reference" / "pusher_mujoco2.json").read_text())
+  assert record["mujoco"] == "2.3.7"
+  moved = [np.linalg.norm(np.subtract(e["object_xy"][-1], e["object_xy"][0])) for e in record["episodes"]]
+  assert sum(m > 0.03 for m in moved) >= 6  # the reference pushes the object in most episodes
+
+  def median_error(model):
+    return np.median([_replayed_object_error(model, e, record["frame_skip"]) for e in record["episodes"]])
+
+  ours = make_task("gym_pusher", physics="mujoco", gym_version="v2").env.model
+  xml_as_is = mujoco.MjModel.from_xml_path(gymnasium_xml("pusher.xml"))
+  v5 = make_task("gym_pusher", physics="mujoco", gym_version="v5").env.model
+  assert median_error(ours) < 0.006
+  assert median_error(xml_as_is) > 0.02 and median_error(v5) > 0.01
 
 
 def _rollouts(name, steps=120, seed=0):

@@ -44,6 +44,16 @@ def gymnasium_xml(name: str) -> str:
   return path
 
 
+def load_model(spec: GymTaskSpec) -> mujoco.MjModel:
+  """The task's model: Gymnasium's XML, compiled through ``mujoco.MjSpec`` with
+  ``spec.model_edit`` where the task has one."""
+  if spec.model_edit is None:
+    return mujoco.MjModel.from_xml_path(gymnasium_xml(spec.xml))
+  model_spec = mujoco.MjSpec.from_file(gymnasium_xml(spec.xml))
+  spec.model_edit(model_spec)
+  return model_spec.compile()
+
+
 @dataclasses.dataclass(frozen=True)
 class GymTaskSpec:
   """One Gymnasium v5 task: its model and its pure functions of the physics readouts."""
@@ -64,6 +74,8 @@ class GymTaskSpec:
   reset_offsets: Callable
   """``reset_offsets(key, m: ModelInfo) -> (qpos - qpos0, qvel)`` of a fresh initial state"""
   description: str
+  model_edit: Callable | None = None
+  """``model_edit(mujoco.MjSpec)``: a change to the XML's model before it is compiled (None: none)"""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -240,6 +252,24 @@ def _pusher_v2_reward(before, after, ctrl, m):
   return value, metrics
 
 
+PUSHER_V2_OBJECT_DENSITY = 1.0
+"""The density given to the cylinder of v2's Pusher object (the XML's is 1e-5)."""
+
+
+def _pusher_v2_object(model_spec) -> None:
+  """v2's Pusher object, made heavy enough for MuJoCo >= 3 to push it as MuJoCo 2 did.
+
+  The XML's object weighs 1.3e-8 kg. Under MuJoCo 2 the arm pushed it, and its path hardly depended
+  on its mass up to a density of about 1 (the damping of its slide joints dominates); under
+  MuJoCo >= 3 the arm passes through it (Gymnasium refuses Pusher-v4 there, and v5 raised its
+  mass 600-fold). At density 1 MuJoCo 4 replays MuJoCo 2.3.7's recorded pushes to a few
+  millimetres in most episodes (``tests/reference/pusher_mujoco2.py``: median 4 mm, against 5 cm
+  for the XML as it is and 4 cm for v5's density of 0.01). The invisible sphere geom, which collides with nothing, is left as it is."""
+  for geom in model_spec.body("object").geoms:
+    if geom.type == mujoco.mjtGeom.mjGEOM_CYLINDER:
+      geom.density = PUSHER_V2_OBJECT_DENSITY
+
+
 def _pusher_offsets(key, m):
   """The object uniform in [-0.3, 0] x [-0.2, 0.2] at least 0.17 from the goal (rejection
   sampling, as Gymnasium's loop), the goal at the origin, arm velocities uniform +-0.005."""
@@ -311,7 +341,8 @@ def _v2_spec(spec: GymTaskSpec) -> GymTaskSpec:
   """gym's v2 version of a v5 task, as far as Gymnasium's files allow (``docs/gym_tasks.md``): the
   alive bonus on every step, the terminal one included; contact forces read as zero (mujoco-py
   2.x computed ``cfrc_ext`` only in ``mj_rnePostConstraint``, which v2 never called), so they are
-  not read at all; Pusher's distances before the step; v2's models where v5 changed them. The
+  not read at all; Pusher's distances before the step; v2's models where v5 changed them, Pusher's
+  object heavy enough to be pushed on MuJoCo >= 3 (``_pusher_v2_object``). The
   observation keeps v5's size: the entries v5 dropped were zero in v2 too."""
   name, readouts = spec.name, _without(spec.readouts, "cfrc_ext")
   changes = {
@@ -321,7 +352,7 @@ def _v2_spec(spec: GymTaskSpec) -> GymTaskSpec:
       "gym_ant": {"reward": lambda b, a, c, m: _ant_reward(b, a, c, m, alive=1.0)},
       "gym_humanoid": {"reward": lambda b, a, c, m: _humanoid_reward(b, a, c, m, alive=1.0)},
       "gym_humanoidstandup": {},
-      "gym_pusher": {"reward": _pusher_v2_reward, "xml": "pusher.xml"},
+      "gym_pusher": {"reward": _pusher_v2_reward, "xml": "pusher.xml", "model_edit": _pusher_v2_object},
   }[name]
   return dataclasses.replace(spec, readouts=readouts, gym_id=spec.gym_id.replace("-v5", "-v2"),
                              description=spec.description.replace("-v5", "-v2") + " (gym v2)",
@@ -364,7 +395,7 @@ class GymEnv:
 
   def __init__(self, spec: GymTaskSpec, options: PhysicsOptions):
     self.spec = spec
-    self.model = mujoco.MjModel.from_xml_path(gymnasium_xml(spec.xml))
+    self.model = load_model(spec)
     if options.backend == "mjx":
       from mqes_jax.envs.physics.mjx_backend import check_mjx_model
 
