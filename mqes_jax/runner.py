@@ -421,18 +421,26 @@ class _SaveTimes:
   """How long this process's checkpoint writes (and its resume's read) took, to price the next.
 
   A state is mostly its replay buffer, whose filled part grows with the epochs done, so a save is
-  priced at the most seconds per epoch done that one has taken so far (a bound from above while
-  the buffer fills; fixed costs make it generous early on)."""
+  priced per epoch done. Of a cost ``a + b * epoch`` (``a, b >= 0``), the seconds per epoch of the
+  latest (largest-epoch) measurement bound every later one from above; early ones are generous,
+  their fixed costs spread over few epochs. So the price is the latest one's seconds per epoch,
+  doubled for the spread between saves of one size (7-12 s for 16 GB on one disk,
+  ``benchmarks/results/run-files-h200-20261222/``), and never more than the most any has taken."""
 
   last_s: float = 0.0
-  per_epoch_s: float = 0.0
+  most_per_epoch_s: float = 0.0
+  latest_epoch: int = -1
+  latest_per_epoch_s: float = 0.0
 
   def record(self, seconds: float, epoch: int) -> None:
     self.last_s = seconds
-    self.per_epoch_s = max(self.per_epoch_s, seconds / max(epoch, 1))
+    per_epoch = seconds / max(epoch, 1)
+    self.most_per_epoch_s = max(self.most_per_epoch_s, per_epoch)
+    if epoch >= self.latest_epoch:
+      self.latest_epoch, self.latest_per_epoch_s = epoch, per_epoch
 
   def predict(self, epoch: int) -> float:
-    return self.per_epoch_s * epoch
+    return min(self.most_per_epoch_s, 2.0 * self.latest_per_epoch_s) * epoch
 
 
 def _chunk_line(config: TrainConfig, epoch: int, chunk_s: float) -> str:

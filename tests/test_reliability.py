@@ -780,6 +780,23 @@ def test_a_run_under_a_deadline_stops_early_enough_for_its_last_checkpoint_to_be
   assert checkpoint.all_epochs(tmp_path) == [3]
 
 
+def test_a_checkpoint_is_priced_from_the_latest_one_not_from_the_fixed_costs_of_early_ones():
+  """Saves cost a + b * epoch: 2 s + 0.01 s an epoch. The warm-up save (epoch 10: 2.1 s) alone
+  prices epoch 1000 at 210 s; after a read at epoch 500 (7 s, 0.014 s an epoch) the price is twice
+  that rate, 28 s, still above the true 12 s; it never exceeds the early bound."""
+  from mqes_jax.runner import _SaveTimes
+
+  cost = lambda epoch: 2.0 + 0.01 * epoch
+  times = _SaveTimes()
+  times.record(cost(10), 10)
+  assert times.predict(1000) == pytest.approx(210.0)
+  times.record(cost(500), 500)
+  assert times.predict(1000) == pytest.approx(28.0) and times.predict(1000) >= cost(1000)
+  times.record(0.5 * cost(800), 800)  # a fast save, half the usual: still a bound after doubling
+  assert times.predict(1000) >= cost(1000)
+  assert all(times.predict(e) <= cost(10) / 10 * e for e in (900, 1000, 5000))
+
+
 def test_periodic_checkpoints_take_at_most_a_tenth_of_the_run(tmp_path, monkeypatch):
   import mqes_jax.runner as runner_module
 
