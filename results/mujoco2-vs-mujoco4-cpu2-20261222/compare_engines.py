@@ -108,7 +108,8 @@ def main():
   args = p.parse_args()
   result = run(args.assets)
   if args.mode == "compare":
-    ref = json.load(open(args.reference))
+    with open(args.reference) as f:
+      ref = json.load(f)
     result = {"mujoco": mujoco.__version__, "reference_mujoco": ref["mujoco"], "tasks": compare(result, ref)}
     for name, r in result["tasks"].items():
       print(f"{name:16s} gap at steps {CHECK_STEPS}: " + ", ".join(f"{v:.1e}" for v in r["gap"].values())
