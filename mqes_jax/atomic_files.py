@@ -47,6 +47,12 @@ def append_synced(path: Path | str, text: str) -> None:
     os.fsync(f.fileno())
 
 
+def is_whole_row(row: dict) -> bool:
+  """Whether a ``csv.DictReader`` row of an appended file is whole: a torn last line (a kill
+  mid-append) has fewer cells than the header names, or more."""
+  return None not in row.values() and None not in row
+
+
 def remove_stale_temporaries(folder: Path | str) -> None:
   """Deletes the temporaries in ``folder`` that killed writes left (never read, so nothing is lost).
 

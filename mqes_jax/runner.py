@@ -25,7 +25,12 @@ import numpy as np
 
 from mqes_jax import replay_buffer, run_folder
 from mqes_jax.acting import params_spec
-from mqes_jax.atomic_files import append_synced, atomic_write_text, remove_stale_temporaries
+from mqes_jax.atomic_files import (
+    append_synced,
+    atomic_write_text,
+    is_whole_row,
+    remove_stale_temporaries,
+)
 from mqes_jax.config import TrainConfig
 from mqes_jax.envs import task_backend
 from mqes_jax.envs.physics import threads_per_shard
@@ -343,7 +348,7 @@ def _read_rows(path: Path, last_epoch: int) -> list[dict]:
   rows = []
   with open(path, newline="") as f:
     for r in csv.DictReader(f):
-      if None in r.values() or None in r or int(r["epoch"]) > last_epoch:
+      if not is_whole_row(r) or int(r["epoch"]) > last_epoch:
         continue
       rows.append({k: _parse_cell(v) for k, v in r.items()})
   return rows
@@ -422,25 +427,22 @@ class _SaveTimes:
 
   A state is mostly its replay buffer, whose filled part grows with the epochs done, so a save is
   priced per epoch done. Of a cost ``a + b * epoch`` (``a, b >= 0``), the seconds per epoch of the
-  latest (largest-epoch) measurement bound every later one from above; early ones are generous,
-  their fixed costs spread over few epochs. So the price is the latest one's seconds per epoch,
-  doubled for the spread between saves of one size (7-12 s for 16 GB on one disk,
-  ``benchmarks/results/run-files-h200-20261222/``), and never more than the most any has taken."""
+  latest measurement (records come in epoch order: the resume's read, then later saves) bound
+  every later one from above; early ones are generous, their fixed costs spread over few epochs.
+  So the price is the latest one's seconds per epoch, doubled for the spread between saves of one
+  size (7-12 s for 16 GB on one disk, ``benchmarks/results/run-files-h200-20261222/``), and never
+  more than the most any has taken."""
 
   last_s: float = 0.0
+  last_per_epoch_s: float = 0.0
   most_per_epoch_s: float = 0.0
-  latest_epoch: int = -1
-  latest_per_epoch_s: float = 0.0
 
   def record(self, seconds: float, epoch: int) -> None:
-    self.last_s = seconds
-    per_epoch = seconds / max(epoch, 1)
-    self.most_per_epoch_s = max(self.most_per_epoch_s, per_epoch)
-    if epoch >= self.latest_epoch:
-      self.latest_epoch, self.latest_per_epoch_s = epoch, per_epoch
+    self.last_s, self.last_per_epoch_s = seconds, seconds / max(epoch, 1)
+    self.most_per_epoch_s = max(self.most_per_epoch_s, self.last_per_epoch_s)
 
   def predict(self, epoch: int) -> float:
-    return min(self.most_per_epoch_s, 2.0 * self.latest_per_epoch_s) * epoch
+    return min(self.most_per_epoch_s, 2.0 * self.last_per_epoch_s) * epoch
 
 
 def _chunk_line(config: TrainConfig, epoch: int, chunk_s: float) -> str:

@@ -262,10 +262,9 @@ def _pusher_v2_object(model_spec) -> None:
   The XML's object weighs 1.3e-8 kg. Under MuJoCo 2 the arm pushed it, and its path hardly depended
   on its mass up to a density of about 1 (the damping of its slide joints dominates); under
   MuJoCo >= 3 the arm passes through it (Gymnasium refuses Pusher-v4 there, and v5 raised its
-  mass 600-fold). At density 1 MuJoCo 4 replays MuJoCo 2.3.7's recorded pushes to a few
-  millimetres in most episodes (``tests/reference/pusher_mujoco2.py``: median 4 mm, against 5 cm
-  for the XML as it is and 4 cm for v5's density of 0.01). The invisible sphere geom, which
-  collides with nothing, is left as it is."""
+  mass 600-fold). At density 1 MuJoCo 4 replays MuJoCo 2.3.7's recorded pushes
+  (``tests/reference/pusher_mujoco2.py``; the figures: ``docs/gym_tasks.md``). The invisible
+  sphere geom, which collides with nothing, is left as it is."""
   for geom in model_spec.body("object").geoms:
     if geom.type == mujoco.mjtGeom.mjGEOM_CYLINDER:
       geom.density = PUSHER_V2_OBJECT_DENSITY

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from mqes_jax import paper_results
+from mqes_jax.atomic_files import is_whole_row
 from mqes_jax.field_names import PHYSICS_FIELDS
 
 IGNORED_CONFIG_FIELDS = frozenset({"seed", "seeds", "epochs_per_chunk", "overlap_evaluation", "out",
@@ -168,7 +169,7 @@ def _read_metrics(run: Path) -> tuple[list[str], list[dict]]:
     with opener(path, "rt", newline="") as f:
       reader = csv.DictReader(f)
       # a torn last line (a run killed mid-append) has fewer cells than the header: not a row
-      rows = [r for r in reader if None not in r.values() and None not in r]
+      rows = [r for r in reader if is_whole_row(r)]
       return list(reader.fieldnames or []), rows
   except OSError:
     return [], []
