@@ -5,6 +5,7 @@ iteration.
         --out DIR
     python -m benchmarks.physics_backends loop --tasks gym_hopper,gym_ant --out DIR
     python -m benchmarks.physics_backends agreement --steps 300 --out DIR
+    python -m benchmarks.physics_backends behaviour --tasks gym_humanoid,gym_ant --out DIR
 
 ``env``: one batched environment step of ``members`` simulations (a jitted scan of 100 steps,
 random actions), per backend; for ``mujoco`` also the host's ``Batch.step`` alone, so the
@@ -13,6 +14,11 @@ the task and its sparse variant (40 members, one environment each), timed per lo
 learning epochs (one environment step and one gradient step per member), with the gradient steps
 alone timed beside it. ``agreement``: the first step at which MJX's and MuJoCo C's rollouts of the
 same initial state and actions differ by more than 1e-3 and 1e-1 in any observation entry.
+``behaviour``: what one MuJoCo C step of a gym task (``--gym-version``, one simulation, one
+thread) costs by what the body does: episodes of 100 steps from the initial pose, never reset, with
+uniform or saturated (+-1) random controls, timed and counted (contacts, solver iterations) over
+the first 20 steps (an untrained policy's episodes end about there) and over the rest (a fallen
+body on the floor, or a learned one pressing on it).
 Each writes ``<mode>.json`` and ``<mode>.md`` under ``--out`` (with the machine and the date).
 """
 
@@ -207,6 +213,51 @@ def run_agreement(ns) -> list[dict]:
   return rows
 
 
+def behaviour_cost(task_name: str, controls: str, gym_version: str, episodes: int = 20,
+                   length: int = 100, early: int = 20, seed: int = 0) -> dict:
+  """us per environment step, contacts and solver iterations per substep, in the first ``early``
+  steps of an episode and after them."""
+  import mujoco
+
+  from mqes_jax.envs.gym_tasks import gym_spec, load_model
+
+  spec = gym_spec(task_name, gym_version)
+  model = load_model(spec)
+  data = mujoco.MjData(model)
+  rng = np.random.default_rng(seed)
+  draw = {"uniform": lambda: rng.uniform(-1, 1, model.nu),
+          "saturated": lambda: rng.choice([-1.0, 1.0], model.nu)}[controls]
+  totals = {phase: np.zeros(3) for phase in ("early", "late")}  # seconds, contacts, iterations
+  for _ in range(episodes):
+    mujoco.mj_resetData(model, data)
+    mujoco.mj_forward(model, data)
+    for t in range(length):
+      data.ctrl[:] = draw()
+      contacts = iterations = 0
+      t0 = time.perf_counter()
+      for _ in range(spec.frame_skip):
+        mujoco.mj_step(model, data)
+        contacts += data.ncon
+        iterations += int(data.solver_niter[0])
+      totals["early" if t < early else "late"] += (time.perf_counter() - t0, contacts, iterations)
+  row = {"task": task_name, "gym_version": gym_version, "controls": controls}
+  for phase, steps in (("early", episodes * early), ("late", episodes * (length - early))):
+    seconds, contacts, iterations = totals[phase]
+    row[f"{phase}_us_per_step"] = round(1e6 * seconds / steps, 1)
+    row[f"{phase}_contacts"] = round(contacts / steps / spec.frame_skip, 1)
+    row[f"{phase}_solver_iterations"] = round(iterations / steps / spec.frame_skip, 1)
+  return row
+
+
+def run_behaviour(ns) -> list[dict]:
+  rows = []
+  for task in ns.tasks:
+    for controls in ("uniform", "saturated"):
+      rows.append(behaviour_cost(task, controls, ns.gym_version))
+      print(json.dumps(rows[-1]), flush=True)
+  return rows
+
+
 def write(out: str, mode: str, rows: list[dict], argv: str) -> None:
   os.makedirs(out, exist_ok=True)
   record = {"command": f"python -m benchmarks.physics_backends {argv}", "machine": machine(),
@@ -228,7 +279,7 @@ def main(argv=None) -> None:
   import sys
 
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0].replace("\n", " "))
-  parser.add_argument("mode", choices=("env", "loop", "agreement"))
+  parser.add_argument("mode", choices=("env", "loop", "agreement", "behaviour"))
   parser.add_argument("--tasks",
                       default="gym_hopper,gym_walker2d,gym_halfcheetah,gym_ant,gym_humanoid,"
                               "gym_humanoidstandup,gym_pusher")
@@ -239,13 +290,15 @@ def main(argv=None) -> None:
   parser.add_argument("--physics-iterations", type=int, default=None,
                       help="env: solver iterations (default: the model's own)")
   parser.add_argument("--steps", type=int, default=300, help="agreement: rollout length")
+  parser.add_argument("--gym-version", default="v2", choices=("v2", "v5"), help="behaviour: the tasks' version")
   parser.add_argument("--out", default=None, help="folder for <mode>.json and <mode>.md")
   args = list(sys.argv[1:] if argv is None else argv)
   ns = parser.parse_args(args)
   ns.tasks = [t for t in ns.tasks.split(",") if t]
   ns.backends = [b for b in ns.backends.split(",") if b]
   ns.members = [int(m) for m in ns.members.split(",") if m]
-  rows = {"env": run_env, "loop": run_loop, "agreement": run_agreement}[ns.mode](ns)
+  rows = {"env": run_env, "loop": run_loop, "agreement": run_agreement,
+          "behaviour": run_behaviour}[ns.mode](ns)
   if ns.out:
     write(ns.out, ns.mode, rows, " ".join(args))
 

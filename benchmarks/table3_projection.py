@@ -17,6 +17,13 @@ pass, timed inside the host call) is recorded per chunk; ``--gradient-steps`` al
 members' gradient steps alone (vmapped, 100 in a scan): the rest of a training iteration is the
 policies, the buffer, the callback's round trip and the metrics.
 
+Every chunk starts from the members' initial states, whose untrained policies fall within a few
+dozen steps; on the mujoco backend a learned gait costs MuJoCo more solver iterations and
+contacts, so a real run's chunks grow slower as it learns and the projection is a lower bound
+(on an H100 the Ant and Humanoid programs ran 1.05-1.75 times their projected rates:
+``benchmarks/results/table3-real-rates-h100-20261222/``). Plan device time by a real run's chunk
+lines, which also give each chunk's host physics by simulations a call.
+
 Rows are merged into ``DIR/projection.json`` (by program), so the programs can be measured over
 several device calls; ``total_device_minutes`` sums the rows there, or with ``--lane`` (programs
 timed in processes running at once, one sequence of programs per lane) takes the longest lane.
@@ -41,6 +48,7 @@ import jax.numpy as jnp
 
 from mqes_jax import replay_buffer
 from mqes_jax.atomic_files import atomic_write_text
+from mqes_jax.envs.physics import host_batches
 from mqes_jax.members import grid_members, member_inputs
 from mqes_jax.runner import member_program, to_host
 from mqes_jax.sweep import load_sweep, parse_settings
@@ -56,11 +64,6 @@ def card_name() -> str:
     if word[:1] in "abhlv" and word[1:].isdigit():
       return word
   return "cpu" if jax.default_backend() == "cpu" else kind.replace(" ", "_")
-
-
-def _host(trainer):
-  physics = getattr(trainer.task.env.unwrapped, "physics", None)
-  return getattr(physics, "host", None)
 
 
 def _evaluations(config, first_epoch: int = 0, epochs: int | None = None) -> int:
@@ -140,7 +143,7 @@ def compile_program(cell, epochs_per_chunk: int, log=print) -> CompiledProgram:
   states = program.init(*member_inputs(config, members))
   compiled = program.chunk.lower(states, jnp.int32(0)).compile()
   return CompiledProgram(config, len(members), program.trainer, states, compiled,
-                         _host(program.trainer), time.perf_counter() - t0)
+                         host_batches(program.trainer.task.env), time.perf_counter() - t0)
 
 
 def measure_program(cell, epochs_per_chunk: int, gradient_steps: bool = False, log=print) -> dict:

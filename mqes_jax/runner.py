@@ -33,7 +33,7 @@ from mqes_jax.atomic_files import (
 )
 from mqes_jax.config import TrainConfig
 from mqes_jax.envs import task_backend
-from mqes_jax.envs.physics import threads_per_shard
+from mqes_jax.envs.physics import host_batches, threads_per_shard
 from mqes_jax.members import (  # grid_members, member_inputs: also imported from here
     behaviour_algos,
     grid_members,
@@ -454,6 +454,16 @@ def _chunk_line(config: TrainConfig, epoch: int, chunk_s: float) -> str:
           + (f" (of {config.num_envs} environments each)" if config.num_envs > 1 else ""))
 
 
+def _host_physics_note(before: dict[int, float], after: dict[int, float]) -> str:
+  """A chunk's host physics seconds, split by simulations a call (``host_batches``): a loop's
+  training steps and its evaluations step different numbers at once."""
+  spent = {n: after[n] - before.get(n, 0.0) for n in sorted(after) if after[n] > before.get(n, 0.0)}
+  if not spent:
+    return ""
+  parts = ", ".join(f"{s:.1f}s in calls of {n} simulations" for n, s in spent.items())
+  return f"; host physics {sum(spent.values()):.1f}s ({parts})"
+
+
 class MemberProgram(NamedTuple):
   """A run's program over its members, sharded over ``mesh``, not yet compiled."""
 
@@ -552,6 +562,7 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
   # members whose divergence has been reported (before a resume too: one warning per member)
   warned = {member_key(e, members[0]) for e in diverged_members(rows, members)}
   chunk_s = 0.0  # the longest chunk so far: the next one is assumed to take as long
+  host = host_batches(trainer.task.env)
   while epoch < config.num_epochs and (max_chunks is None or chunks_run < max_chunks):
     # a chunk that does not end the run is followed, at the deadline, by a checkpoint of the state
     next_epoch = epoch + chunk_epochs
@@ -560,12 +571,15 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
       log(f"stopping at epoch {epoch}: the next chunk (~{chunk_s:.0f}s) and the checkpoint after "
           f"it (~{save_s:.0f}s) would end past the deadline")
       break
+    host_before = dict(host.step_seconds_by_size) if host else {}
     t_chunk = time.perf_counter()
     states, metrics = compiled(states, jnp.int32(epoch))
     metrics = to_host(metrics)
     this_chunk_s = time.perf_counter() - t_chunk
     chunk_s = max(chunk_s, this_chunk_s)
     chunk_line = _chunk_line(config, epoch, this_chunk_s)
+    if host:
+      chunk_line += _host_physics_note(host_before, host.step_seconds_by_size)
     new_rows = metrics_rows(metrics, members, epoch)
     file_begun = bool(rows)  # by the resume above or this process's earlier chunks
     rows.extend(new_rows)

@@ -11,7 +11,8 @@ import pytest
 from mqes_jax.config import TrainConfig
 from mqes_jax.envs import make_task, task_backend
 from mqes_jax.envs.gym_tasks import SPECS
-from mqes_jax.runner import train_run
+from mqes_jax.envs.physics import host_batches
+from mqes_jax.runner import _host_physics_note, train_run
 
 ORACLE_STEPS = 250
 EPISODE = 100  # the paper's time limit, as in training
@@ -164,6 +165,24 @@ def test_an_unstable_simulation_ends_its_episode_with_finite_values():
   assert float(next_state.env_state.metrics["physics_unstable"]) == 0.0  # a fresh episode follows
   stepped = jax.jit(env.step)(state.env_state, jnp.zeros(task.action_size))
   assert float(stepped.metrics["physics_unstable"]) == 1.0
+
+
+def test_host_physics_is_timed_by_simulations_a_call():
+  # A loop's training steps and its evaluations step different numbers of simulations a call;
+  # the run's chunk lines split the host's seconds by that number.
+  task = make_task("gym_hopper", EPISODE, physics="mujoco", physics_threads=1)
+  host = host_batches(task.env)
+  step = jax.jit(jax.vmap(task.env.step))
+  for n in (2, 5, 5):
+    states = jax.jit(jax.vmap(task.env.reset))(jax.random.split(jax.random.key(n), n))
+    jax.block_until_ready(step(states, jnp.zeros((n, task.action_size))))
+  assert sorted(host.step_seconds_by_size) == [2, 5]
+  assert sum(host.step_seconds_by_size.values()) == pytest.approx(host.host_seconds["step"])
+  assert host_batches(make_task("gym_hopper", EPISODE, physics="mjx").env) is None
+  note = _host_physics_note({2: 1.0, 20: 4.0}, {2: 1.5, 20: 6.0, 40: 0.3})
+  assert note == ("; host physics 2.8s (0.5s in calls of 2 simulations, 2.0s in calls of 20 "
+                  "simulations, 0.3s in calls of 40 simulations)")
+  assert _host_physics_note({2: 1.0}, {2: 1.0}) == ""
 
 
 @pytest.mark.parametrize("name", ["gym_sparse_hopper", "gym_sparse_humanoidstandup", "gym_stochastic_ant"])

@@ -92,6 +92,13 @@ def make_physics(model, readouts: tuple[str, ...], frame_skip: int, options: Phy
   return MujocoPhysics(model, readouts, frame_skip, options.threads)
 
 
+def host_batches(env):
+  """The host side of ``env``'s physics (through any wrappers) on the mujoco backend, whose
+  ``host_seconds`` and ``step_seconds_by_size`` count the time spent in MuJoCo; None on MJX."""
+  physics = getattr(getattr(env, "unwrapped", env), "physics", None)
+  return getattr(physics, "host", None)
+
+
 def _with_solver(model, iterations, ls_iterations):
   import copy
 

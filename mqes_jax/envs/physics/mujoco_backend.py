@@ -83,6 +83,9 @@ class _HostBatches:
     self._lock = threading.Lock()  # guards the idle lists and counters; the Batches run unlocked
     self.host_seconds = {"step": 0.0, "post_constraint": 0.0}
     """Wall seconds spent in the host calls so far, all devices' summed (benchmarks read them)."""
+    self.step_seconds_by_size: dict[int, float] = {}
+    """The same seconds of ``step`` calls by their number of simulations, which tells a loop's
+    training steps (members x num_envs a call) from its evaluations' (members x eval_episodes)."""
     self.simulations_stepped = 0
 
   @contextlib.contextmanager
@@ -161,7 +164,9 @@ class _HostBatches:
     words = rows.view(np.uint32)
     with self._lock:
       self.simulations_stepped += n
-      self.host_seconds["step"] += time.perf_counter() - t0
+      seconds = time.perf_counter() - t0
+      self.host_seconds["step"] += seconds
+      self.step_seconds_by_size[n] = self.step_seconds_by_size.get(n, 0.0) + seconds
       self.host_seconds["post_constraint"] += post_s
     return (words.reshape(lead + words.shape[1:]), hi.reshape(lead + hi.shape[1:]),
             lo.reshape(lead + lo.shape[1:]), unstable.reshape(lead).astype(np.float32))
