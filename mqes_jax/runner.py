@@ -67,6 +67,9 @@ class RunResult:
   """Epochs run by this call."""
   compile_s: float | None = None
   """Seconds to build and compile the program (None when skipped)."""
+  last_chunk_s_per_epoch: float | None = None
+  """Seconds per epoch of the last chunk this call ran (None: it ran none): what the epochs still
+  to run cost at least, as a run grows slower while it learns (its episodes last longer)."""
 
 
 def seed_keys(config: TrainConfig) -> jax.Array:
@@ -562,6 +565,7 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
   # members whose divergence has been reported (before a resume too: one warning per member)
   warned = {member_key(e, members[0]) for e in diverged_members(rows, members)}
   chunk_s = 0.0  # the longest chunk so far: the next one is assumed to take as long
+  last_chunk_s_per_epoch = None
   host = host_batches(trainer.task.env)
   while epoch < config.num_epochs and (max_chunks is None or chunks_run < max_chunks):
     # a chunk that does not end the run is followed, at the deadline, by a checkpoint of the state
@@ -577,6 +581,7 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
     metrics = to_host(metrics)
     this_chunk_s = time.perf_counter() - t_chunk
     chunk_s = max(chunk_s, this_chunk_s)
+    last_chunk_s_per_epoch = this_chunk_s / chunk_epochs
     chunk_line = _chunk_line(config, epoch, this_chunk_s)
     if host:
       chunk_line += _host_physics_note(host_before, host.step_seconds_by_size)
@@ -617,7 +622,8 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
       if not progress:
         log(f"checkpoint at epoch {epoch}: {seconds:.1f}s")
     return RunResult(summary=None, states=states, rows=rows, trainer=trainer, compile_s=compile_s,
-                     epoch=epoch, epochs_run=epoch - first_epoch)
+                     epoch=epoch, epochs_run=epoch - first_epoch,
+                     last_chunk_s_per_epoch=last_chunk_s_per_epoch)
 
   # each member's last evaluation (rows are in epoch order; NaN: no evaluation that epoch)
   final = {member_key(r, members[0]): r["eval_return"] for r in rows if not math.isnan(r["eval_return"])}
@@ -647,4 +653,5 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
   checkpoint.keep_only_newest(out)  # finished: the last states are not resumed from
   return RunResult(summary=summary, states=states, rows=rows, trainer=trainer, compile_s=compile_s,
-                   epoch=epoch, epochs_run=epoch - first_epoch)
+                   epoch=epoch, epochs_run=epoch - first_epoch,
+                   last_chunk_s_per_epoch=last_chunk_s_per_epoch)

@@ -439,6 +439,7 @@ def _damage(run: Path, epoch: int, damage: str) -> None:
 def test_damaged_newest_checkpoint_falls_back_to_the_previous_one(damage, uninterrupted, tmp_path):
   first = train_run(CFG, tmp_path, progress=False, max_chunks=2, checkpoint_every_s=0)
   assert first.summary is None and checkpoint.all_epochs(tmp_path) == [3, 6]  # two kept
+  assert first.last_chunk_s_per_epoch > 0  # what the sweep prices the epochs left by
   _damage(tmp_path, 6, damage)
   logs = []
   second = train_run(CFG, tmp_path, progress=False, log=logs.append)

@@ -383,7 +383,8 @@ def test_a_cell_stopped_at_the_deadline_is_logged_as_not_finished(tmp_path, monk
 
   def fake_train_run(config, out, **kwargs):
     now[0] += 100.0
-    return runner.RunResult(summary=None, skipped=False, compile_s=10.0, epoch=5, epochs_run=3)
+    return runner.RunResult(summary=None, skipped=False, compile_s=10.0, epoch=5, epochs_run=3,
+                            last_chunk_s_per_epoch=12.0)
 
   monkeypatch.setattr(sweep_module, "time", types.SimpleNamespace(time=lambda: now[0], perf_counter=lambda: now[0]))
   monkeypatch.setattr(runner, "train_run", fake_train_run)
@@ -394,6 +395,8 @@ def test_a_cell_stopped_at_the_deadline_is_logged_as_not_finished(tmp_path, monk
   logs = []
   result = sweep_module.run_sweep(load_sweep(spec), progress=False, log=logs.append)
   assert result["finished"] == 0 and result["cells"] == 1
-  assert "point_mass/sac: not finished, stopped at 500 of 1,000 steps, checkpointed" in "\n".join(logs)
+  # 5 epochs left at the last chunk's 12 s an epoch
+  assert ("point_mass/sac: not finished, stopped at 500 of 1,000 steps, checkpointed; about 60s of "
+          "steps left at its last chunk's rate (run the sweep again to resume it)") in logs
   # 3 epochs x 100 steps x 2 seeds = 600 steps in 100 s; 5 epochs x 100 x 2 = 1,000 left: 167 s
   assert logs[-2] == "cells finished 0/1 (after cell 1); 6 env steps/s over this sweep; about 167s of steps left"
