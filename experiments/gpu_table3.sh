@@ -12,6 +12,8 @@
 #        programs at once take turns on the card)
 #   env: SEEDS (10), DEADLINE_S (540: every run is stopped this many seconds after the start, so its
 #        finished epochs come back within the device's 600 s per call), XLA_FLAGS (passed through),
+#        XLA_PYTHON_CLIENT_MEM_FRACTION (with several processes, 0.9 / their number each: the share
+#        of the card's memory each process's allocator may hold; one process alone has no cap),
 #        SETTINGS ("": extra settings for every run, e.g. "--set overlap_evaluation=true", which
 #        steps evaluation alongside training (the same numbers in about half the sequential steps;
 #        worth it on MJX, not on the mujoco backend, where every simulation costs host time)),
@@ -118,6 +120,15 @@ note_unfinished() {
   done
 }
 note_unfinished "unfinished, checkpointed"
+# XLA's allocator grows by regions that double in size, taking what it can get of the card, so
+# processes at once starve each other of memory (two Table 3 programs that need 19 and 35 GB
+# filled an 80 GB card: benchmarks/results/table3-real-rates-h100-20261222/). Each gets an equal
+# share, headroom left for the CUDA graphs XLA instantiates outside it, unless one is given.
+if [ "${#names[@]}" -gt 1 ] && [ -z "${XLA_PYTHON_CLIENT_MEM_FRACTION:-}" ]; then
+  XLA_PYTHON_CLIENT_MEM_FRACTION=$(awk -v n="${#names[@]}" 'BEGIN { printf "%.2f", 0.9 / n }')
+  export XLA_PYTHON_CLIENT_MEM_FRACTION
+  echo "${#names[@]} processes: each may hold ${XLA_PYTHON_CLIENT_MEM_FRACTION} of the card's memory" | tee -a "$logs/card.txt"
+fi
 pids=()
 left=$(( deadline - ($(date +%s) - start) ))
 for i in "${!names[@]}"; do

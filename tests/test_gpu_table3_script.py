@@ -42,7 +42,7 @@ echo "step,eval_return" > "$cell/metrics.csv"
 echo '{}' > "$cell/config.json"; echo '{}' > "$cell/summary.json"
 head -c 100000 /dev/zero > "$cell/checkpoints/replay_buffer"
 echo "# report" > "$out/report/results.md"
-echo "sweep of $tasks done"
+echo "sweep of $tasks done; memory fraction ${XLA_PYTHON_CLIENT_MEM_FRACTION:-uncapped}"
 """
 
 
@@ -67,9 +67,9 @@ def _call(root, fakes, out, tasksets, **env_vars):
   """One device call: $OUT emptied first, as the device does."""
   shutil.rmtree(out, ignore_errors=True)
   out.mkdir()
-  env = dict(os.environ, PATH=f"{fakes}:{os.environ['PATH']}", OUT=str(out), PACK_S="1",
-             DEADLINE_S="60", **env_vars)
-  env.pop("MPS", None)
+  env = {k: v for k, v in os.environ.items() if k not in ("MPS", "XLA_PYTHON_CLIENT_MEM_FRACTION")}
+  env.update(PATH=f"{fakes}:{os.environ['PATH']}", OUT=str(out), PACK_S="1", DEADLINE_S="60",
+             **env_vars)
   r = subprocess.run(["bash", "experiments/gpu_table3.sh", tasksets], check=False, cwd=root,
                      env=env, capture_output=True, text=True, timeout=120)
   assert r.returncode == 0, r.stdout + r.stderr
@@ -92,6 +92,19 @@ def test_each_process_of_a_call_comes_back_as_its_own_archive(device_copy, tmp_p
   assert len(stamps) == 1 and stamps.pop().endswith("-H200")
   assert {name.split("/")[3] for name in logs} >= {
       "card.txt", "walls.txt", "gym_a-sac_dsac_mqes_g_mqes_q.log", "gym_b_gym_c-sac_dsac.log"}
+
+
+def test_processes_at_once_each_get_a_share_of_the_cards_memory(device_copy, tmp_path):
+  root, fakes = device_copy
+  logs = root / ".table3_work" / "logs"
+  said = lambda name: (logs / f"{name}.log").read_text().splitlines()[-1]
+  _call(root, fakes, tmp_path / "out", "gym_a gym_b:sac gym_b:dsac")
+  assert [said(n) for n in ("gym_a-sac_dsac_mqes_g_mqes_q", "gym_b-sac", "gym_b-dsac")] == [
+      f"sweep of {t} done; memory fraction 0.30" for t in ("gym_a", "gym_b", "gym_b")]
+  _call(root, fakes, tmp_path / "out", "gym_c")  # alone: the allocator's own default
+  assert said("gym_c-sac_dsac_mqes_g_mqes_q") == "sweep of gym_c done; memory fraction uncapped"
+  _call(root, fakes, tmp_path / "out", "gym_d gym_e", XLA_PYTHON_CLIENT_MEM_FRACTION="0.6")
+  assert said("gym_d-sac_dsac_mqes_g_mqes_q") == "sweep of gym_d done; memory fraction 0.6"
 
 
 def test_a_later_call_on_the_warm_machine_returns_only_its_own_processes(device_copy, tmp_path):
