@@ -17,12 +17,12 @@ pass, timed inside the host call) is recorded per chunk; ``--gradient-steps`` al
 members' gradient steps alone (vmapped, 100 in a scan): the rest of a training iteration is the
 policies, the buffer, the callback's round trip and the metrics.
 
-Every chunk starts from the members' initial states, whose untrained policies fall within a few
-dozen steps; on the mujoco backend a learned gait costs MuJoCo more solver iterations and
-contacts, so a real run's chunks grow slower as it learns and the projection is a lower bound
-(on an H100 the Ant and Humanoid programs ran 1.05-1.75 times their projected rates:
-``benchmarks/results/table3-real-rates-h100-20261222/``). Plan device time by a real run's chunk
-lines, which also give each chunk's host physics by simulations a call.
+Every chunk starts from the members' initial states: an empty replay buffer and untrained
+policies. Real runs on an H100 ran 1.05-1.75 times the projected rates, slower from their first
+learning chunk and slower still as they learned
+(``benchmarks/results/table3-real-rates-h100-20261222/``). So the projection is a lower bound.
+Plan device time by a real run's chunk lines, which also give each chunk's host physics by
+simulations per call.
 
 Rows are merged into ``DIR/projection.json`` (by program), so the programs can be measured over
 several device calls; ``total_device_minutes`` sums the rows there, or with ``--lane`` (programs
