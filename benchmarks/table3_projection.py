@@ -17,8 +17,8 @@ pass, timed inside the host call) is recorded per chunk; ``--gradient-steps`` al
 members' gradient steps alone (vmapped, 100 in a scan): the rest of a training iteration is the
 policies, the buffer, the callback's round trip and the metrics.
 
-Every chunk starts from the members' initial states: an empty replay buffer and untrained
-policies. Real runs on an H100 ran 1.05-1.75 times the projected rates, slower from their first
+Every chunk starts from the members' initial states, with untrained policies; their replay
+buffers are counted full, so that minibatches gather from the whole buffer. Real runs on an H100 ran 1.05-1.75 times the projected rates, slower from their first
 learning chunk and slower still as they learned
 (``benchmarks/results/table3-real-rates-h100-20261222/``). So the projection is a lower bound.
 Plan device time by a real run's chunk lines, which also give each chunk's host physics by
@@ -133,6 +133,14 @@ class CompiledProgram(NamedTuple):
   compile_s: float
 
 
+def _as_if_filled(states, capacity: int):
+  """The states with every replay buffer counted full (its rows still zeros), so that a gradient
+  step's minibatch gathers rows spread over the whole buffer, as a real run's does, instead of
+  row 0 again and again."""
+  buffer = states.buffer
+  return states.replace(buffer=buffer.replace(size=jnp.full_like(buffer.size, capacity)))
+
+
 def compile_program(cell, epochs_per_chunk: int, log=print) -> CompiledProgram:
   """``cell``'s program built as the sweep builds it, but for chunks of ``epochs_per_chunk``,
   with its members' initial states, compiled."""
@@ -140,7 +148,7 @@ def compile_program(cell, epochs_per_chunk: int, log=print) -> CompiledProgram:
   members = grid_members(config, cell.grid)
   t0 = time.perf_counter()
   program = member_program(config, cell.grid, len(members), log=log)
-  states = program.init(*member_inputs(config, members))
+  states = _as_if_filled(program.init(*member_inputs(config, members)), config.capacity)
   compiled = program.chunk.lower(states, jnp.int32(0)).compile()
   return CompiledProgram(config, len(members), program.trainer, states, compiled,
                          host_batches(program.trainer.task.env), time.perf_counter() - t0)

@@ -70,3 +70,25 @@ def test_a_task_set_may_name_its_own_algorithms():
                    (["gym_hopper", "gym_sparse_hopper"], ["mqes_g"]),
                    (["gym_humanoid"], ["sac", "dsac"])]
   assert proj.program_specs(None, None) == [(None, None)]
+
+
+def test_chunks_are_timed_with_minibatches_gathered_from_the_whole_buffer():
+  # A real run's minibatches gather rows spread over its buffer; an initial state's empty buffer
+  # would give row 0 every time.
+  import jax
+  import jax.numpy as jnp
+  from flax import struct
+
+  from mqes_jax import replay_buffer
+
+  @struct.dataclass
+  class States:
+    buffer: replay_buffer.BufferState
+
+  capacity = 1000
+  empty = replay_buffer.init(jax.ShapeDtypeStruct((), jnp.int32), capacity)
+  empty = empty.replace(data=jnp.arange(capacity, dtype=jnp.int32))  # each row holds its index
+  rows = lambda b: set(replay_buffer.sample(b, jax.random.key(0), 256).tolist())
+  assert rows(empty) == {0}
+  filled = proj._as_if_filled(States(buffer=empty), capacity).buffer
+  assert int(filled.size) == capacity and len(rows(filled)) > 200
