@@ -68,8 +68,8 @@ class RunResult:
   compile_s: float | None = None
   """Seconds to build and compile the program (None when skipped)."""
   last_chunk_s_per_epoch: float | None = None
-  """Seconds per epoch of the last chunk this call ran (None: it ran none): what the epochs still
-  to run cost at least, as a run grows slower while it learns (its episodes last longer)."""
+  """Seconds per epoch of the last chunk this call ran (None: it ran none): about what the epochs
+  still to run cost each, at least (a run grows slower as it learns)."""
 
 
 def seed_keys(config: TrainConfig) -> jax.Array:

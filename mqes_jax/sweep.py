@@ -254,11 +254,11 @@ def _run_cells(sweep: Sweep, progress: bool, log, checkpoint_every_s, stop_at, o
     if not result.skipped:
       compile_s = float(result.compile_s or 0.0)
     if result.summary is None:  # stopped at the deadline: say so, so a log's last lines never read as a finished cell
-      rate = result.last_chunk_s_per_epoch
-      left = (f"; about {(cell.config.num_epochs - result.epoch) * rate:,.0f}s of steps left at its last "
-              "chunk's rate" if rate else "")
+      epoch_s = result.last_chunk_s_per_epoch
+      cell_left = (f"; about {(cell.config.num_epochs - result.epoch) * epoch_s:,.0f}s of steps left "
+                   "at its last chunk's rate" if epoch_s else "")
       log(f"{cell.name}: not finished, stopped at {result.epoch * cell.config.steps_per_epoch:,} of "
-          f"{cell.config.steps:,} steps, checkpointed{left} (run the sweep again to resume it)")
+          f"{cell.config.steps:,} steps, checkpointed{cell_left} (run the sweep again to resume it)")
     elapsed = time.perf_counter() - t0
     rate = steps_done / elapsed if steps_done else float("nan")
     left = total - steps_done
