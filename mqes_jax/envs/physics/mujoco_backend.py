@@ -81,12 +81,18 @@ class _HostBatches:
     self.shapes = field_shapes(model, readouts)
     self._idle: dict = {}
     self._lock = threading.Lock()  # guards the idle lists and counters; the Batches run unlocked
-    self.host_seconds = {"step": 0.0, "post_constraint": 0.0}
-    """Wall seconds spent in the host calls so far, all devices' summed (benchmarks read them)."""
     self.step_seconds_by_size: dict[int, float] = {}
-    """The same seconds of ``step`` calls by their number of simulations, which tells a loop's
-    training steps (members x num_envs a call) from its evaluations' (members x eval_episodes)."""
+    """Wall seconds spent in ``step`` calls so far, all devices' summed, by the calls' number of
+    simulations, which tells a loop's training steps (members x num_envs a call) from its
+    evaluations' (members x eval_episodes)."""
+    self._post_constraint_s = 0.0
     self.simulations_stepped = 0
+
+  @property
+  def host_seconds(self) -> dict[str, float]:
+    """Wall seconds spent in ``step`` calls so far, and of them in the post-constraint pass
+    (benchmarks read them)."""
+    return {"step": sum(self.step_seconds_by_size.values()), "post_constraint": self._post_constraint_s}
 
   @contextlib.contextmanager
   def _slot(self, n: int, persistent: bool):
@@ -164,10 +170,8 @@ class _HostBatches:
     words = rows.view(np.uint32)
     with self._lock:
       self.simulations_stepped += n
-      seconds = time.perf_counter() - t0
-      self.host_seconds["step"] += seconds
-      self.step_seconds_by_size[n] = self.step_seconds_by_size.get(n, 0.0) + seconds
-      self.host_seconds["post_constraint"] += post_s
+      self.step_seconds_by_size[n] = self.step_seconds_by_size.get(n, 0.0) + time.perf_counter() - t0
+      self._post_constraint_s += post_s
     return (words.reshape(lead + words.shape[1:]), hi.reshape(lead + hi.shape[1:]),
             lo.reshape(lead + lo.shape[1:]), unstable.reshape(lead).astype(np.float32))
 
