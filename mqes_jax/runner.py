@@ -434,7 +434,9 @@ class _SaveTimes:
   every later one from above; early ones are generous, their fixed costs spread over few epochs.
   So the price is the latest one's seconds per epoch, doubled for the spread between saves of one
   size (7-12 s for 16 GB on one disk, ``benchmarks/results/run-files-h200-20261222/``), and never
-  more than the most any has taken."""
+  more than the most any has taken. Where fixed costs dominate (the first save also compiles its
+  digest) the price grows far past the truth as the epochs pass, so under a deadline a save is
+  timed again once ``worth_measuring``."""
 
   last_s: float = 0.0
   last_per_epoch_s: float = 0.0
@@ -446,6 +448,13 @@ class _SaveTimes:
 
   def predict(self, epoch: int) -> float:
     return min(self.most_per_epoch_s, 2.0 * self.last_per_epoch_s) * epoch
+
+  def worth_measuring(self, epoch: int, seconds_left: float) -> bool:
+    """Whether a save now, timed, may price the last one lower by more than it costs: its price
+    has grown past twice the seconds measured (a save of a smaller state, whose fixed costs are
+    spread over fewer epochs), and past a tenth of the time left, where it decides when to stop."""
+    price = self.predict(epoch)
+    return price > 4.0 * self.last_s and price > SAVE_SHARE * seconds_left
 
 
 def _chunk_line(config: TrainConfig, epoch: int, chunk_s: float) -> str:
@@ -604,8 +613,11 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
     due = checkpoint_every_s is not None and since >= checkpoint_every_s and (
         checkpoint_every_s == 0 or since >= (1 / SAVE_SHARE - 1) * save_times.last_s)
     # Under a deadline, also keep the end of warm-up: the first learning chunk, far slower than the
-    # warm-up ones, cannot be predicted from them and may be cut.
-    due = agreed(due or (stop_at is not None and epoch - chunk_epochs < config.warmup_epochs <= epoch))
+    # warm-up ones, cannot be predicted from them and may be cut. And measure a save again where
+    # its price, scaled up from a smaller one, would stop the run early.
+    due = agreed(due or (stop_at is not None and (
+        epoch - chunk_epochs < config.warmup_epochs <= epoch
+        or (epoch < config.num_epochs and save_times.worth_measuring(epoch, stop_at - time.time())))))
     if epoch >= config.num_epochs:
       checkpoint.save(out, epoch, states, final=True)
     elif due:

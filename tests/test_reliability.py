@@ -781,6 +781,38 @@ def test_a_run_under_a_deadline_stops_early_enough_for_its_last_checkpoint_to_be
   assert checkpoint.all_epochs(tmp_path) == [3]
 
 
+def test_under_a_deadline_a_save_priced_up_from_a_small_one_is_timed_again(tmp_path, monkeypatch):
+  """Saves dominated by fixed costs (3 s + 0.02 s an epoch; chunks 5 s): priced per epoch from the
+  warm-up save alone, the price at epoch 36 is 40 s and the run would stop there, a third of its
+  window unused. Timed again when the price has grown fourfold, the saves price it near the truth:
+  the run ends within two chunks and a save of its deadline, with two extra saves."""
+  import mqes_jax.runner as runner_module
+
+  clock = _FakeClock()
+  monkeypatch.setattr(runner_module, "time", clock)
+  cost, chunk = (lambda epoch: 3.0 + 0.02 * epoch), 5.0
+  saves, real_save, real_to_host = [], checkpoint.save, runner_module.to_host
+
+  def timed_save(run_dir, epoch, states, final=False, make_room=False):
+    real_save(run_dir, epoch, states, final=final, make_room=make_room)
+    if not final:
+      saves.append(epoch)
+      clock.now += cost(epoch)
+
+  def timed_chunk(tree):  # inside the chunk's timing, as its device work is
+    clock.now += chunk
+    return real_to_host(tree)
+
+  monkeypatch.setattr(checkpoint, "save", timed_save)
+  monkeypatch.setattr(runner_module, "to_host", timed_chunk)
+  stop_at = clock.now + 100.0
+  result = train_run(dataclasses.replace(CFG, steps=6000), tmp_path, progress=False,
+                     checkpoint_every_s=None, stop_at=stop_at)
+  assert result.summary is None and clock.now <= stop_at
+  assert stop_at - clock.now < 2 * chunk + cost(result.epoch)
+  assert saves[0] == 3 and saves[-1] == result.epoch and len(saves) == 4
+
+
 def test_a_checkpoint_is_priced_from_the_latest_one_not_from_the_fixed_costs_of_early_ones():
   """Saves cost a + b * epoch: 2 s + 0.01 s an epoch. The warm-up save (epoch 10: 2.1 s) alone
   prices epoch 1000 at 210 s; after a read at epoch 500 (7 s, 0.014 s an epoch) the price is twice
