@@ -21,7 +21,7 @@ set -u
 source benchmarks/device_setup.sh || exit 1
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 mkdir -p "$OUT/proj"
-{ nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader; echo "host cores: $(nproc)"; } \
+{ nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader; echo "host cores: $(nproc)"; host_line; } \
   | tee -a "$OUT/proj/card.txt"
 groups=()
 [ -n "${2:-}" ] && groups=(--algo-groups "$2")

@@ -62,7 +62,7 @@ work=$PWD/.table3_work; logs=$work/logs; mkdir -p "$work" "$logs"
 [ -e "$logs/.stamp" ] || echo "$(date -u +%Y%m%d-%H%M)-$(nvidia-smi --query-gpu=name --format=csv,noheader \
   | head -n 1 | tr -c 'A-Za-z0-9\n' '_' | sed 's/^NVIDIA_//; s/_*$//')" > "$logs/.stamp"
 { echo "call $(date -u '+%Y-%m-%d %H:%M') UTC: $0 $*"
-  nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader
+  nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader; host_line
   echo "XLA_FLAGS=${XLA_FLAGS:-}"; df -h "$work" | tail -n 1; } | tee -a "$logs/card.txt"
 nvidia-smi --query-gpu=timestamp,utilization.gpu,memory.used --format=csv -l 15 > "$logs/gpu_util-$(date +%H%M%S).csv" 2>&1 &
 util_pid=$!
