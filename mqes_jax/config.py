@@ -165,6 +165,8 @@ class TrainConfig:
   """The last this many epochs are each evaluated, whatever eval_every says. Table 3's score of a seed is the mean of its last 10 evaluations, so eval_every = 10 with eval_final_epochs = 10 gives the score from exactly the evaluations of a run that evaluates every epoch (same policies, same keys: the schedule changes no number of the run), with a tenth of the evaluation steps before the window; the curves get every eval_every-th epoch. Evaluating never changes training, so either way the training is the same."""
   overlap_evaluation: Annotated[bool, BOOLEAN] = False
   """Step each epoch's evaluation episodes alongside the next epoch's training steps (one env call per step for both) instead of in a loop of their own: the same evaluations (same policy, same keys) and the same training, in about half the sequential steps. Worth it where a step is latency-bound (a GPU); needs episode_length <= steps_per_epoch."""
+  overlap_physics: Annotated[bool, BOOLEAN] = False
+  """Compute each gradient step while the host steps the physics (the `mujoco` backend, one environment per seed) instead of after it: the same results. The step is computed on the minibatch that sampling will draw once the new transition is stored, and computed again after the store where a minibatch draws that transition's row (for a 256-row batch, 256 / buffer size a member). Worth it where the host's physics is a large part of a step; with `mjx` it changes nothing."""
   physics_iterations: Annotated[int | None, integer(1, optional=True)] = None
   """MJX constraint-solver iterations (the model's `opt.iterations`). None keeps the task's own: Brax sets 1 for ant and humanoid on MJX and keeps the XML's value elsewhere (4 for hopper, walker2d and halfcheetah). Fewer iterations make a GPU step much faster, and they change the physics, so report any change (`mqes-jax report` names such runs as a task of their own). Sparse variants keep the thresholds calibrated under the task's own settings."""
   physics_ls_iterations: Annotated[int | None, integer(1, optional=True)] = None
@@ -229,6 +231,9 @@ class TrainConfig:
       raise UserError(
           f"steps_per_epoch must be a multiple of num_envs ({self.num_envs}), got {self.steps_per_epoch}; "
           f"e.g. {max(1, round(self.steps_per_epoch / self.num_envs)) * self.num_envs}")
+    if self.overlap_physics and self.num_envs != 1:
+      raise UserError(f"overlap_physics needs num_envs = 1 (one environment per seed, the paper's "
+                      f"protocol), got num_envs={self.num_envs}")
     if self.overlap_evaluation and self.episode_length > self.iterations_per_epoch:
       raise UserError(
           f"overlap_evaluation needs episode_length <= steps_per_epoch / num_envs (an evaluation must fit in "

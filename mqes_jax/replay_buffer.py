@@ -113,8 +113,23 @@ def sample(state: BufferState, key: jax.Array, batch_size: int) -> Any:
 
   An empty buffer is a caller error; under jit it cannot raise, so it returns row 0 (zeros).
   """
-  indices = jax.random.randint(key, (batch_size,), 0, jnp.maximum(state.size, 1))
+  return gather(state, sample_indices(key, state.size, batch_size))
+
+
+def sample_indices(key: jax.Array, size, batch_size: int) -> jax.Array:
+  """The rows ``sample`` draws from a buffer of ``size`` filled rows (int32[batch_size]): a
+  caller may draw them before the buffer has that size (``size_after_add``)."""
+  return jax.random.randint(key, (batch_size,), 0, jnp.maximum(size, 1))
+
+
+def gather(state: BufferState, indices: jax.Array) -> Any:
+  """The rows at ``indices``."""
   return jax.tree.map(lambda store: jnp.take(store, indices, axis=0, mode="clip"), state.data)
+
+
+def size_after_add(state: BufferState) -> jax.Array:
+  """The buffer's size once ``add`` has stored one more (valid) row."""
+  return jnp.minimum(state.size + 1, state.capacity)
 
 
 def bytes_per_item(example_item: Any) -> int:

@@ -14,7 +14,9 @@ Warm-up and evaluation are switched with ``lax.cond`` on the epoch index, which 
 seeds (unbatched under ``vmap``), so the branch not taken costs nothing. With
 ``overlap_evaluation`` an epoch's evaluation episodes are instead stepped during the next epoch's
 training steps, in the same batched environment call (``run_epochs``, ``mqes_jax/evaluation.py``):
-half the sequential environment calls, which is what a latency-bound GPU step costs.
+half the sequential environment calls, which is what a latency-bound GPU step costs. With
+``overlap_physics`` the gradient step is computed while the host steps the physics (the ``mujoco``
+backend), with the same results (``_step_and_learn_overlapped``).
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from mqes_jax.algorithms import get_algorithm
 from mqes_jax.behaviour import make_behaviour_policy
 from mqes_jax.config import TrainConfig
 from mqes_jax.envs import EpisodeState, Task, Transition, make_task, physics_group_size
+from mqes_jax.envs.physics import during_host_step
 from mqes_jax.envs.reward_choice import reward_choice_step
 from mqes_jax.evaluation import PendingEvaluation
 from mqes_jax.members import check_behaviour_algos, check_member_tasks
@@ -161,23 +164,27 @@ def _with_eval_return(metrics, eval_return):
   return {**out, "eval_return": eval_return, "env_steps": metrics["env_steps"]}
 
 
+MEMBER_AXIS = "members"
+"""The name of the member axis that ``run_epochs`` vmaps (``map_in_groups``)."""
+
+
 def map_in_groups(f: Callable, xs, group: int | None):
-  """``jax.vmap(f)(xs)`` computed at most ``group`` members at a time (None: all at once), the groups
-  one after another (a ``lax.map`` of vmapped groups). The groups are equal when a divisor of the
+  """``jax.vmap(f, axis_name=MEMBER_AXIS)(xs)`` computed at most ``group`` members at a time (None:
+  all at once), the groups one after another (a ``lax.map`` of vmapped groups). The groups are equal when a divisor of the
   member count is at least half of ``group`` (one vmapped body to compile); otherwise a smaller last
   group follows. Unlike ``lax.map(batch_size=...)`` it takes leaves of size 0 (MJX states have them)."""
   n = jax.tree.leaves(xs)[0].shape[0]
   if group is None or n <= group:
-    return jax.vmap(f)(xs)
+    return jax.vmap(f, axis_name=MEMBER_AXIS)(xs)
   divisor = max(d for d in range(1, group + 1) if n % d == 0)
   group = divisor if 2 * divisor >= group else group
   full = n - n % group
   out = []
   if full:
     grouped = jax.tree.map(lambda a: a[:full].reshape((full // group, group) + a.shape[1:]), xs)
-    out.append(jax.tree.map(lambda a: a.reshape((full,) + a.shape[2:]), jax.lax.map(jax.vmap(f), grouped)))
+    out.append(jax.tree.map(lambda a: a.reshape((full,) + a.shape[2:]), jax.lax.map(jax.vmap(f, axis_name=MEMBER_AXIS), grouped)))
   if full < n:
-    out.append(jax.vmap(f)(jax.tree.map(lambda a: a[full:], xs)))
+    out.append(jax.vmap(f, axis_name=MEMBER_AXIS)(jax.tree.map(lambda a: a[full:], xs)))
   return out[0] if len(out) == 1 else jax.tree.map(lambda *a: jnp.concatenate(a), *out)
 
 
@@ -463,6 +470,14 @@ def _checked_step(loop: Loop, before: SeedState, after: SeedState, metrics: dict
           metrics | flags | {"skipped_update": stopped})
 
 
+def _skipped_steps(loop: Loop, state: SeedState, learn_steps: Callable):
+  """What ``learn_steps(state)`` returns without its gradient steps (warm-up): the state as it
+  was, NaN metrics and False flags."""
+  shapes = jax.eval_shape(learn_steps, state)[1]
+  return state, {k: jnp.full(v.shape, jnp.nan if v.dtype != bool else False, v.dtype)
+                 for k, v in shapes.items()}
+
+
 def _learn_steps(loop: Loop, state: SeedState, learn, k_update):
   """One gradient step per environment step just taken, one after another, if ``learn`` (an
   unbatched bool: a real branch); NaN metrics (and flags False) otherwise."""
@@ -478,17 +493,110 @@ def _learn_steps(loop: Loop, state: SeedState, learn, k_update):
       return learn_step(state, k_update)
     return jax.lax.scan(learn_step, state, jax.random.split(k_update, num_envs))
 
-  def skip_steps(state):
-    shapes = jax.eval_shape(learn_steps, state)[1]
-    return state, {k: jnp.full(v.shape, jnp.nan if v.dtype != bool else False, v.dtype)
-                   for k, v in shapes.items()}
+  return jax.lax.cond(learn, learn_steps, lambda s: _skipped_steps(loop, s, learn_steps), state)
 
-  return jax.lax.cond(learn, learn_steps, skip_steps, state)
+
+def _any_member(flag):
+  """``flag`` of any member vmapped with it (unbatched: a ``lax.cond`` on it stays a branch rather
+  than both sides and a select); ``flag`` itself outside that vmap."""
+  try:
+    return jax.lax.pmax(flag.astype(jnp.int32), MEMBER_AXIS) > 0
+  except NameError:  # not under run_epochs' member vmap: one member
+    return flag
+
+
+def _learned(stepped: SeedState) -> dict:
+  return {f: getattr(stepped, f) for f in _LEARNED_FIELDS}
+
+
+def _step_and_learn_overlapped(loop: Loop, state: SeedState, learn, action, fresh, evaluation_in,
+                               k_update):
+  """The environment step and the gradient step after it, the gradient step computed while the
+  host steps the physics (``physics.during_host_step``): the same results as stepping, storing,
+  then learning (``_record``, ``_learn_steps``).
+
+  The gradient step needs the stored transition only where its minibatch draws it, so it is
+  computed first on the minibatch that ``sample`` will draw once the transition is stored (the
+  same key and size), gathered before it is. Where any member's minibatch holds the transition's
+  row, or the transition is not stored (not finite: the buffer's size differs), every member's
+  step is computed again after the store (a row of 256 of a buffer of n: 256 / n a member).
+
+  Returns:
+    ``(state, update_metrics, stepped, episodes, transition, info, finite)``.
+  """
+  config = loop.config
+  k_sample, k = jax.random.split(k_update)  # as _learn_steps' learn_step splits it
+  rows = replay_buffer.sample_indices(k_sample, replay_buffer.size_after_add(state.buffer),
+                                      config.batch_size)
+  held = (state.replace(buffer=None, env=None), replay_buffer.gather(state.buffer, rows))
+
+  def gradient_step(held):
+    s, batch = held
+    stepped, metrics = loop.update(s, batch, k)
+    return _learned(stepped), metrics
+
+  def speculate(held):  # nothing to learn in warm-up
+    zeros = lambda h: jax.tree.map(jnp.zeros_like, jax.eval_shape(gradient_step, h))
+    return jax.lax.cond(learn, gradient_step, zeros, held)
+
+  with during_host_step(speculate, held) as during:
+    stepped, episodes = _step_envs(loop, state, action, evaluation_in)
+  insert_index = state.buffer.insert_index
+  state, transition, info, finite = _record(loop, state, action, stepped, fresh)
+  if during.result is None:  # the physics ran on the device: nothing was overlapped
+    return (*_learn_steps(loop, state, learn, k_update), stepped, episodes, transition, info, finite)
+  redo = _any_member(jnp.any(rows == insert_index) | ~finite)
+
+  def learn_step(state):
+    learned, metrics = jax.lax.cond(
+        redo, lambda: gradient_step((state, replay_buffer.sample(state.buffer, k_sample, config.batch_size))),
+        lambda: during.result)
+    return _checked_step(loop, state, state.replace(**learned), metrics)
+
+  state, update_metrics = jax.lax.cond(learn, learn_step, lambda s: _skipped_steps(loop, s, learn_step),
+                                       state)
+  return state, update_metrics, stepped, episodes, transition, info, finite
+
+
+def _act(loop: Loop, state: SeedState, learn, k_act):
+  """The behaviour action in each of the seed's environments, with its diagnostics."""
+  if loop.num_envs == 1:
+    return behaviour_action(loop, state, learn, state.env.obs, k_act)
+  # the diagnostics of all environments' steps, averaged with the epoch's
+  return jax.vmap(functools.partial(behaviour_action, loop), in_axes=(None, None, 0, 0))(
+      state, learn, state.env.obs, jax.random.split(k_act, loop.num_envs))
+
+
+def _step_envs(loop: Loop, state: SeedState, action, evaluation_in):
+  """The seed's environments stepped (with ``evaluation_in``'s episodes, in the same call): the
+  stepped states, and the episodes advanced (None without ``evaluation_in``)."""
+  if evaluation_in is not None:
+    return _step_with_evaluation(loop, state, action, evaluation_in)
+  step_own = loop.step_env if loop.num_envs == 1 else jax.vmap(loop.step_env, in_axes=(0, 0, None))
+  return step_own(state.env.env_state, action, state.task_index), None
+
+
+def _record(loop: Loop, state: SeedState, action, stepped, fresh):
+  """The step's transitions stored (``task.advance``: the true next observation, then the reset
+  where an episode ended): the state, the transitions, the episodes' info, and which transitions
+  were finite (a transition with a NaN or inf is counted, not stored)."""
+  num_envs = loop.num_envs
+  per_env = (lambda f: f) if num_envs == 1 else jax.vmap
+  env, transition, info = per_env(loop.task.advance)(state.env, action, stepped, fresh)
+  add = replay_buffer.add if num_envs == 1 else replay_buffer.add_batch
+  finite = replay_buffer.all_finite(transition, batched=num_envs > 1)
+  stored_rewards = jnp.where(finite, jnp.abs(transition.reward), 0)  # those added to the buffer
+  max_abs_reward = jnp.maximum(state.max_abs_reward, jnp.max(stored_rewards))
+  state = state.replace(env=env, env_steps=state.env_steps + num_envs,
+                        buffer=add(state.buffer, transition, finite), max_abs_reward=max_abs_reward)
+  return state, transition, info, finite
 
 
 def env_step(loop: Loop, state: SeedState, learn, fresh, evaluation_in=None):
   """One environment step in each of the seed's environments (resetting to ``fresh`` where an
-  episode ends), then as many gradient steps if ``learn``.
+  episode ends), then as many gradient steps if ``learn``. With ``config.overlap_physics`` (one
+  environment per seed) the gradient step is computed while the host steps the physics, with the
+  same results (``_step_and_learn_overlapped``).
 
   Args:
     evaluation_in: ``(actor_params, episodes, active)``: evaluation episodes stepped in the same
@@ -497,29 +605,16 @@ def env_step(loop: Loop, state: SeedState, learn, fresh, evaluation_in=None):
   Returns:
     ``(state, step_metrics)``, or ``(state, step_metrics, episodes)`` with ``evaluation_in``.
   """
-  num_envs = loop.num_envs
   key, k_act, k_update = jax.random.split(state.key, 3)
-  if num_envs == 1:
-    action, diagnostics = behaviour_action(loop, state, learn, state.env.obs, k_act)
-  else:  # the diagnostics of all environments' steps, averaged with the epoch's
-    action, diagnostics = jax.vmap(functools.partial(behaviour_action, loop), in_axes=(None, None, 0, 0))(
-        state, learn, state.env.obs, jax.random.split(k_act, num_envs))
-  episodes = None
-  if evaluation_in is None:  # = task.step_to(state.env, action, fresh), with the member's reward
-    step_own = loop.step_env if num_envs == 1 else jax.vmap(loop.step_env, in_axes=(0, 0, None))
-    stepped = step_own(state.env.env_state, action, state.task_index)
+  action, diagnostics = _act(loop, state, learn, k_act)
+  if loop.config.overlap_physics and loop.num_envs == 1:
+    state, update_metrics, stepped, episodes, transition, info, finite = _step_and_learn_overlapped(
+        loop, state, learn, action, fresh, evaluation_in, k_update)
   else:
-    stepped, episodes = _step_with_evaluation(loop, state, action, evaluation_in)
-  per_env = (lambda f: f) if num_envs == 1 else jax.vmap
-  env, transition, info = per_env(loop.task.advance)(state.env, action, stepped, fresh)
-  add = replay_buffer.add if num_envs == 1 else replay_buffer.add_batch
-  # a transition with a NaN or inf is counted, not stored
-  finite = replay_buffer.all_finite(transition, batched=num_envs > 1)
-  stored_rewards = jnp.where(finite, jnp.abs(transition.reward), 0)  # those added to the buffer
-  max_abs_reward = jnp.maximum(state.max_abs_reward, jnp.max(stored_rewards))
-  state = state.replace(env=env, key=key, env_steps=state.env_steps + num_envs,
-                        buffer=add(state.buffer, transition, finite), max_abs_reward=max_abs_reward)
-  state, update_metrics = _learn_steps(loop, state, learn, k_update)
+    stepped, episodes = _step_envs(loop, state, action, evaluation_in)
+    state, transition, info, finite = _record(loop, state, action, stepped, fresh)
+    state, update_metrics = _learn_steps(loop, state, learn, k_update)
+  state = state.replace(key=key)
   count = lambda flag: jnp.sum(update_metrics.pop(flag), dtype=jnp.int32)  # False in warm-up
   counts = dict(nonfinite_updates=count("nonfinite_update"),
                 q_over_bound_updates=count("q_over_bound_update"),

@@ -20,13 +20,57 @@ Backends (``PHYSICS_BACKENDS``):
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import os
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
 from flax import struct
 
 PHYSICS_BACKENDS = ("mjx", "mujoco")
+
+
+@dataclasses.dataclass
+class DuringStep:
+  """Device work to trace into the next host physics step (``during_host_step``): ``fn(args)``.
+  ``result`` is its output once a backend traced it; None where none did (``mjx``: nothing to
+  overlap)."""
+
+  fn: Callable
+  args: Any
+  result: Any = None
+  taken: bool = False
+
+
+_during: list[DuringStep] = []  # trace-time only: the open ``during_host_step`` contexts
+
+
+@contextlib.contextmanager
+def during_host_step(fn: Callable, args):
+  """Traces ``fn(args)`` inside the next host physics step traced in this context, between the
+  call that starts the host's step and the one that waits for it, so that the device computes it
+  while the host steps; yields the ``DuringStep`` that then holds its result.
+
+  Nothing but scheduling changes: ``fn`` sees only ``args`` (which must not depend on the step),
+  and the step's results do not depend on ``fn``."""
+  job = DuringStep(fn, args)
+  _during.append(job)
+  try:
+    yield job
+  finally:
+    _during.remove(job)
+
+
+def take_during_step() -> DuringStep | None:
+  """The innermost open ``during_host_step`` not yet traced (the backend that traces it marks it
+  taken), or None."""
+  for job in reversed(_during):
+    if not job.taken:
+      job.taken = True
+      return job
+  return None
 
 # MjData fields computed only by mj_rnePostConstraint, which Gymnasium calls after every step.
 POST_CONSTRAINT_FIELDS = frozenset({"cfrc_ext", "cfrc_int", "cacc"})

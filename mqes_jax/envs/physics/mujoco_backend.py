@@ -28,9 +28,11 @@ A simulation that MuJoCo flags as unstable (bad qpos, qvel or qacc, or an error)
 from __future__ import annotations
 
 import contextlib
+import itertools
 import os
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -38,7 +40,7 @@ import mujoco
 import mujoco.batch
 import numpy as np
 
-from mqes_jax.envs.physics import POST_CONSTRAINT_FIELDS, Readout, field_shapes
+from mqes_jax.envs.physics import POST_CONSTRAINT_FIELDS, Readout, field_shapes, take_during_step
 
 _INTEGRATION = mujoco.mjtState.mjSTATE_INTEGRATION
 _INSTABILITY_WARNINGS = [int(mujoco.mjtWarning.mjWARN_BADQPOS),
@@ -87,6 +89,9 @@ class _HostBatches:
     evaluations' (members x eval_episodes)."""
     self._post_constraint_s = 0.0
     self.simulations_stepped = 0
+    self._tickets = itertools.count()
+    self._started: dict = {}  # ticket -> Future of a step started by ``step_begin``
+    self._pool: ThreadPoolExecutor | None = None
 
   @property
   def host_seconds(self) -> dict[str, float]:
@@ -175,6 +180,30 @@ class _HostBatches:
     return (words.reshape(lead + words.shape[1:]), hi.reshape(lead + hi.shape[1:]),
             lo.reshape(lead + lo.shape[1:]), unstable.reshape(lead).astype(np.float32))
 
+  _MOST_STARTED = 64
+  """Steps started and not yet waited for, at most: a ticket XLA never passes on (a duplicated
+  start) is dropped past this many."""
+
+  def step_begin(self, words, ctrl):
+    """Starts ``step(words, ctrl)`` on a host thread and returns at once: its ticket, one per
+    simulation (int32, the batch's shape), for ``step_end``."""
+    words, ctrl = np.array(words), np.array(ctrl)  # the callback's buffers live only during it
+    with self._lock:
+      if self._pool is None:  # a thread per concurrent call (the devices of a sharded run)
+        self._pool = ThreadPoolExecutor(max_workers=8, thread_name_prefix="mujoco-step")
+      ticket = next(self._tickets) % 2**31
+      self._started[ticket] = self._pool.submit(self.step, words, ctrl)
+      while len(self._started) > self._MOST_STARTED:
+        self._started.pop(next(iter(self._started)))
+    return np.full(words.shape[:-1], ticket, np.int32)
+
+  def step_end(self, ticket, words, ctrl, after):
+    """The result of the step that ``step_begin`` started (``after``: device work it waited for,
+    unused). A ticket no start holds (XLA may run a pure call twice) steps here, the same step."""
+    with self._lock:
+      started = self._started.pop(int(np.ravel(ticket)[0]), None)
+    return started.result() if started is not None else self.step(words, ctrl)
+
   def _post_constraint(self, slot, n):
     """``mj_rnePostConstraint`` on each simulation's MjData, as Gymnasium calls it after
     ``mj_step``. Serial: ``get_data``'s copy (~6 us, several times the call itself) holds the GIL,
@@ -224,13 +253,26 @@ class MujocoPhysics:
     return words, self._unpack(hi, lo)
 
   def step(self, words, ctrl):
+    """One step. Inside ``physics.during_host_step`` the host's step is started, the context's
+    device work traced, and the step waited for after it: the host steps while the device works
+    (the optimisation barriers order the calls around that work)."""
     k = sum(self.sizes)
     shapes = (jax.ShapeDtypeStruct((self.words,), jnp.uint32),
               jax.ShapeDtypeStruct((k,), jnp.float32), jax.ShapeDtypeStruct((k,), jnp.float32),
               jax.ShapeDtypeStruct((), jnp.float32))
-    words, hi, lo, unstable = jax.pure_callback(self.host.step, shapes, words,
-                                                jnp.asarray(ctrl, jnp.float32),
-                                                vmap_method="broadcast_all")
+    ctrl = jnp.asarray(ctrl, jnp.float32)
+    job = take_during_step()
+    if job is None:
+      words, hi, lo, unstable = jax.pure_callback(self.host.step, shapes, words, ctrl,
+                                                  vmap_method="broadcast_all")
+      return words, self._unpack(hi, lo), unstable
+    ticket = jax.pure_callback(self.host.step_begin, jax.ShapeDtypeStruct((), jnp.int32), words,
+                               ctrl, vmap_method="broadcast_all")
+    ticket, args = jax.lax.optimization_barrier((ticket, job.args))
+    job.result = jax.lax.optimization_barrier(job.fn(args))
+    after = jnp.ravel(jax.tree.leaves(job.result)[0])[:1]  # all of the work, through the barrier
+    words, hi, lo, unstable = jax.pure_callback(self.host.step_end, shapes, ticket, words, ctrl,
+                                                after, vmap_method="broadcast_all")
     return words, self._unpack(hi, lo), unstable
 
   def qpos_qvel(self, words) -> tuple[np.ndarray, np.ndarray]:
