@@ -39,6 +39,7 @@ fi
 folders=".whl"; [ "${1:-}" = peers ] && folders=".whl .whl-peers"
 tree=$(git ls-files -z --cached --others --exclude-standard | xargs -0 du -cb 2>/dev/null | tail -n 1 | cut -f1)
 wheels=$(du -scb $folders | tail -n 1 | cut -f1)
-limit=$((64 * 1024 * 1024))
-echo "a call carrying $folders sends $(( (tree + wheels) / 1024 / 1024 )) MiB (checkout $(( tree / 1024 / 1024 )), wheels $(( wheels / 1024 / 1024 ))) of at most 64"
-[ $((tree + wheels)) -lt $limit ] || { echo "device_wheels: that is over the device's 64 MiB" >&2; exit 1; }
+cache=0; [ -d .jax_cache_carry ] && cache=$(du -sb .jax_cache_carry | cut -f1)  # carried by every Table 3 call
+limit=$((64 * 1024 * 1024)); mib=$((1024 * 1024))
+echo "a call carrying $folders and .jax_cache_carry sends $(( (tree + wheels + cache) / mib )) MiB (checkout $(( tree / mib )), wheels $(( wheels / mib )), cache $(( cache / mib ))) of at most 64"
+[ $((tree + wheels + cache)) -lt $limit ] || { echo "device_wheels: that is over the device's 64 MiB (keep only the autotuning results in .jax_cache_carry: experiments/device_queue.md)" >&2; exit 1; }

@@ -49,8 +49,8 @@
 #   find results/table3/table3_gym -name metrics.csv -exec xz -9 -T0 -f {} +   (the report reads
 #   metrics.csv.xz; the checkout travels to the device, 64 MiB at most with the wheels)
 # The compilation cache
-# comes back as $OUT/jax_cache.tgz: `mkdir -p .jax_cache_carry && tar xzf jax_cache.tgz -C
-# .jax_cache_carry` here, and `carry: [".whl", ".jax_cache_carry"]` in later calls.
+# comes back as $OUT/jax_cache.tgz; what of it to keep in .jax_cache_carry here for later calls'
+# `carry: [".whl", ".jax_cache_carry"]`: experiments/device_queue.md.
 set -u
 start=$(date +%s)
 source benchmarks/device_setup.sh || exit 1
