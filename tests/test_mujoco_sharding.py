@@ -101,6 +101,18 @@ def test_sharded_run_equals_the_one_device_run(two_devices, tmp_path):
 
 
 @pytest.mark.slow
+def test_a_sharded_run_with_the_physics_overlapped_equals_it_without(two_devices, tmp_path):
+  """Each device's shard starts and ends its own host steps, at the same time as the other's:
+  the tickets keep them apart, and every number is the run's without the overlap."""
+  import dataclasses
+
+  out, _, _ = two_devices
+  train_run(dataclasses.replace(CFG, overlap_physics=True), tmp_path, progress=False,
+            devices=jax.devices()[:2])
+  assert _rows(out) == _rows(tmp_path)
+
+
+@pytest.mark.slow
 def test_a_killed_sharded_run_resumes_to_the_unbroken_ones_results(two_devices, tmp_path,
                                                                    subprocess_env):
   out, _, _ = two_devices
