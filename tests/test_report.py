@@ -503,3 +503,32 @@ def test_report_imports_neither_jax_nor_matplotlib():
           "print(sorted(m for m in ('jax', 'jaxlib', 'matplotlib') if m in sys.modules))\n")
   out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
   assert out.stdout.strip() == "[]"
+
+
+def test_paper_table_lays_ours_over_the_papers_per_cell(sweep):
+  """paper_table.md: per cell a row of ours (mean ± std, IQM [CI], † where incomplete) over the
+  paper's; columns the algorithms in the paper's order; a cell without an algorithm says so; the
+  orderings' verdicts as orderings.csv has them."""
+  _, result = sweep
+  lines = Path(result["paper_table_md"]).read_text().splitlines()
+  rows = {c[0]: c[1:] for c in ([x.strip() for x in line.strip("|").split("|")] for line in lines)
+          if len(c) > 1}
+  assert rows["cell (budget)"] == ["SAC", "DSAC", "MQES_G"]  # no mqes_q cell in the sweep
+  cells = {(c["task"], c["algo"]): c for c in result["cells"]}
+  dsac = cells[("ant", "dsac")]
+  ours = rows["Ant (250k), ours"]
+  assert ours[1] == (f"{dsac['mean']:.1f} ± {dsac['std']:.1f} (IQM {dsac['iqm']:.1f} "
+                     f"[{dsac['iqm_lo']:.1f}, {dsac['iqm_hi']:.1f}])")
+  assert ours[0].endswith("†") and not ours[1].endswith("†")  # ant/sac: 4 of 5 seeds
+  assert rows["Ant, paper"] == ["276.0 ± 24.5", "456.5 ± 52.2", "507.5 ± 12.2"]
+  assert rows["point_mass (—), ours"][0] == "not run yet"  # point_mass has dsac and mqes_g only
+  assert "point_mass, paper" not in rows  # not one of the paper's tasks
+  with open(result["orderings_csv"]) as f:
+    verdict = {(r["task"], r["claim"]): r for r in csv.DictReader(f)}
+  header = rows["cell"]
+  assert header == ["MQES_G >= DSAC", "MQES_Q >= DSAC", "DSAC >= SAC"]
+  ant = rows["Ant"]
+  assert ant[1] == "not run yet" and ant[2].startswith("not judged")
+  judged = verdict[("ant", "mqes_g >= dsac")]
+  words = {"supports": "supported", "contradicts": "contradicted", "cannot tell": "can't tell"}
+  assert ant[0].startswith(words[judged["verdict"]] + ": ")

@@ -59,7 +59,7 @@ def report(run_dir: str | os.PathLike, out_dir: str | os.PathLike | None = None,
   lines += [f"  diverged, left out: {r['task']} / {r['label']}: {diverged_text(r['diverged'])}"
             for r in results if r["diverged"]]
   lines += [f"  {paths['results_md']}", f"  {paths['results_csv']}", f"  {paths['cells_csv']}",
-            f"  {paths['scores_csv']}", f"  {paths['orderings_csv']}"]
+            f"  {paths['scores_csv']}", f"  {paths['orderings_csv']}", f"  {paths['paper_table_md']}"]
   lines += [f"  {p}" for p in plot_paths.values()]
   return {"out_dir": str(out), **{k: str(v) for k, v in paths.items()},
           "plots": {t: str(p) for t, p in plot_paths.items()}, "cells": results,

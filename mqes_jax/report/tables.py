@@ -1,5 +1,5 @@
 """Per-cell results (seeds' scores, mean, std, IQM, status) and the tables written from them:
-results.md, results.csv, cells.csv, scores.csv and orderings.csv."""
+results.md, results.csv, cells.csv, scores.csv, orderings.csv and paper_table.md."""
 
 from __future__ import annotations
 
@@ -16,7 +16,14 @@ import numpy as np
 from mqes_jax import paper_results
 from mqes_jax.atomic_files import atomic_write_text
 from mqes_jax.report.loading import DIVERGED_RULE, Cell, SeedData, _algo_rank, _task_rank
-from mqes_jax.report.stats import DEFAULT_BOOTSTRAP, DEFAULT_SEED, iqm_ci, orderings, sample_std
+from mqes_jax.report.stats import (
+  DEFAULT_BOOTSTRAP,
+  DEFAULT_SEED,
+  PAPER_ORDERINGS,
+  iqm_ci,
+  orderings,
+  sample_std,
+)
 
 DEFAULT_LAST_EPOCHS = 10
 
@@ -189,6 +196,59 @@ def _wide_table(tasks: list[str], groups, by_key: dict) -> tuple[list[str], list
   return columns, rows
 
 
+_VERDICT_WORDS = {"supports": "supported", "contradicts": "contradicted", "cannot tell": "can't tell"}
+
+
+def _cell_name(task: str) -> str:
+  """A task as the paper's Table 3 names it (``Sparse Ant-v2`` -> ``Sparse Ant``), else itself."""
+  name = paper_results.paper_task_name(task)
+  return task if name is None else name.rsplit("-v", 1)[0]
+
+
+def paper_table_lines(tasks: list[str], groups, by_key: dict, order: list[dict]) -> list[str]:
+  """The table of Table 3 as the paper lays it out: a row of ours per cell (mean ± std, then the
+  IQM with its interval) and a row of the paper's under it; then each cell's verdict on each of
+  the paper's orderings. For results/README.md."""
+  columns = [(algo, label) for algo, labels in groups for label in labels]
+  names = [label.upper() if label == algo else label for algo, label in columns]
+  lines = ["| cell (budget) | " + " | ".join(names) + " |", "| --- " * (len(names) + 1) + "|"]
+  for task in tasks:
+    ours = []
+    for _, label in columns:
+      r = by_key.get((task, label))
+      if r is None:
+        ours.append("not run yet")
+        continue
+      mark = "" if r["complete"] else f" {INCOMPLETE_MARK}"
+      ours.append(f"{mean_std_text(r['mean'], r['std'])} (IQM {iqm_text(r['iqm'], r['iqm_lo'], r['iqm_hi'])})"
+                  + mark)
+    budget = paper_results.paper_budget(task)
+    lines.append(f"| {_cell_name(task)} ({_steps_text(budget) if budget else '—'}), ours | "
+                 + " | ".join(ours) + " |")
+    paper = [paper_results.paper_value(task, algo) for algo, _ in columns]
+    if any(p is not None for p in paper):
+      lines.append(f"| {_cell_name(task)}, paper | "
+                   + " | ".join(mean_std_text(*p) if p else "—" for p in paper) + " |")
+  claims = [f"{a} >= {b}" for a, b in PAPER_ORDERINGS]
+  verdicts = {(o["task"], o["claim"]): o for o in order}
+  if verdicts:
+    lines += ["", "| cell | " + " | ".join(c.upper() for c in claims) + " |",
+              "| --- " * (len(claims) + 1) + "|"]
+    for task in tasks:
+      row = []
+      for claim in claims:
+        o = verdicts.get((task, claim))
+        if o is None:
+          row.append("not run yet")
+        elif not math.isfinite(o["difference"]):
+          row.append(o["verdict"])
+        else:
+          words = _VERDICT_WORDS.get(o["verdict"], o["verdict"])
+          row.append(f"{words}: {iqm_text(o['difference'], o['lo'], o['hi'])}")
+      lines.append(f"| {_cell_name(task)} | " + " | ".join(row) + " |")
+  return lines
+
+
 def write_tables(results: list[dict], out: Path, last_epochs: int, bootstrap: int, seed: int,
                  iqm_method: str) -> dict[str, Path]:
   tasks = sorted({r["task"] for r in results}, key=_task_rank)
@@ -284,6 +344,9 @@ def write_tables(results: list[dict], out: Path, last_epochs: int, bootstrap: in
                    f"mean(A) - mean(B) over seeds' scores ({bootstrap} bootstrap resamples, each "
                    "algorithm's seeds resampled on their own): supports = interval above 0, "
                    "contradicts = below 0, cannot tell = it covers 0.")]
+  paths["paper_table_md"] = out / "paper_table.md"
+  atomic_write_text(paths["paper_table_md"],
+                    "\n".join(paper_table_lines(tasks, groups, by_key, order)) + "\n")
   paths["orderings_csv"] = out / "orderings.csv"
   _write_csv(paths["orderings_csv"],
              ["task", "claim", "seeds", "difference", "lo", "hi", "verdict"], order)
