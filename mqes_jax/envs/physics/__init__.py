@@ -15,7 +15,9 @@ Backends (``PHYSICS_BACKENDS``):
 * ``mjx``: MuJoCo XLA, float32, traced into the program like any JAX function.
 * ``mujoco``: MuJoCo C in float64 on the host's cores (``mujoco.batch``), called through
   ``jax.pure_callback``; one call steps every simulation of the batch (of a device's shard of the
-  members, in a sharded run: each device makes its own call, on threads of its own).
+  members, in a sharded run: each device makes its own call, on threads of its own). Inside
+  ``during_host_step`` it splits the call into a start and an end, with the context's device work
+  traced between them, so that the device computes while the host steps.
 """
 
 from __future__ import annotations
