@@ -18,11 +18,14 @@ members' gradient steps alone (vmapped, 100 in a scan): the rest of a training i
 policies, the buffer, the callback's round trip and the metrics.
 
 Every chunk starts from the members' initial states, with untrained policies; their replay
-buffers are counted full, so that minibatches gather from the whole buffer. Real runs on an H100
-ran 1.05-1.75 times the projected rates, slower from their first learning chunk and slower still
-as they learned (``benchmarks/results/table3-real-rates-h100-20261222/``). So the projection is a
-lower bound. Plan device time by a real run's chunk lines, which also give each chunk's host
-physics by simulations per call.
+buffers are counted full, so that minibatches gather from the whole buffer. It is neither bound
+of a real run: on an H100, real runs took 1.05-1.75 times the projected rates
+(``benchmarks/results/table3-real-rates-h100-20261222/``, buffers then counted empty), and an Ant
+run that got faster as it learned 0.70 times its full-buffer projection; the same projection ran
+1.65-1.82 times faster on another machine's host
+(``benchmarks/results/table3-projection-full-buffer-h100-20261222/``). Plan device time by a real
+run's chunk lines on the block's own host (``benchmarks.chunk_lines``), which also give each
+chunk's host physics by simulations per call.
 
 Rows are merged into ``DIR/projection.json`` (by program), so the programs can be measured over
 several device calls; ``total_device_minutes`` sums the rows there, or with ``--lane`` (programs

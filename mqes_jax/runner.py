@@ -451,8 +451,9 @@ class _SaveTimes:
 
   def worth_measuring(self, epoch: int, seconds_left: float) -> bool:
     """Whether a save now, timed, may price the last one lower by more than it costs: its price
-    has grown past twice the seconds measured (a save of a smaller state, whose fixed costs are
-    spread over fewer epochs), and past a tenth of the time left, where it decides when to stop."""
+    has grown past four times the seconds measured (the epochs at least doubled since that save of
+    a smaller state, whose fixed costs weigh most), and past a tenth of the time left, where it
+    decides when to stop."""
     price = self.predict(epoch)
     return price > 4.0 * self.last_s and price > SAVE_SHARE * seconds_left
 

@@ -170,21 +170,23 @@ MEMBER_AXIS = "members"
 
 def map_in_groups(f: Callable, xs, group: int | None):
   """``jax.vmap(f, axis_name=MEMBER_AXIS)(xs)`` computed at most ``group`` members at a time (None:
-  all at once), the groups one after another (a ``lax.map`` of vmapped groups). The groups are equal when a divisor of the
-  member count is at least half of ``group`` (one vmapped body to compile); otherwise a smaller last
-  group follows. Unlike ``lax.map(batch_size=...)`` it takes leaves of size 0 (MJX states have them)."""
+  all at once), the groups one after another (a ``lax.map`` of vmapped groups). The groups are
+  equal when a divisor of the member count is at least half of ``group`` (one vmapped body to
+  compile); otherwise a smaller last group follows. Unlike ``lax.map(batch_size=...)`` it takes
+  leaves of size 0 (MJX states have them)."""
+  vmapped = jax.vmap(f, axis_name=MEMBER_AXIS)
   n = jax.tree.leaves(xs)[0].shape[0]
   if group is None or n <= group:
-    return jax.vmap(f, axis_name=MEMBER_AXIS)(xs)
+    return vmapped(xs)
   divisor = max(d for d in range(1, group + 1) if n % d == 0)
   group = divisor if 2 * divisor >= group else group
   full = n - n % group
   out = []
   if full:
     grouped = jax.tree.map(lambda a: a[:full].reshape((full // group, group) + a.shape[1:]), xs)
-    out.append(jax.tree.map(lambda a: a.reshape((full,) + a.shape[2:]), jax.lax.map(jax.vmap(f, axis_name=MEMBER_AXIS), grouped)))
+    out.append(jax.tree.map(lambda a: a.reshape((full,) + a.shape[2:]), jax.lax.map(vmapped, grouped)))
   if full < n:
-    out.append(jax.vmap(f, axis_name=MEMBER_AXIS)(jax.tree.map(lambda a: a[full:], xs)))
+    out.append(vmapped(jax.tree.map(lambda a: a[full:], xs)))
   return out[0] if len(out) == 1 else jax.tree.map(lambda *a: jnp.concatenate(a), *out)
 
 
@@ -470,7 +472,7 @@ def _checked_step(loop: Loop, before: SeedState, after: SeedState, metrics: dict
           metrics | flags | {"skipped_update": stopped})
 
 
-def _skipped_steps(loop: Loop, state: SeedState, learn_steps: Callable):
+def _skipped_steps(state: SeedState, learn_steps: Callable):
   """What ``learn_steps(state)`` returns without its gradient steps (warm-up): the state as it
   was, NaN metrics and False flags."""
   shapes = jax.eval_shape(learn_steps, state)[1]
@@ -493,7 +495,7 @@ def _learn_steps(loop: Loop, state: SeedState, learn, k_update):
       return learn_step(state, k_update)
     return jax.lax.scan(learn_step, state, jax.random.split(k_update, num_envs))
 
-  return jax.lax.cond(learn, learn_steps, lambda s: _skipped_steps(loop, s, learn_steps), state)
+  return jax.lax.cond(learn, learn_steps, lambda s: _skipped_steps(s, learn_steps), state)
 
 
 def _any_member(flag):
@@ -553,7 +555,7 @@ def _step_and_learn_overlapped(loop: Loop, state: SeedState, learn, action, fres
         lambda: during.result)
     return _checked_step(loop, state, state.replace(**learned), metrics)
 
-  state, update_metrics = jax.lax.cond(learn, learn_step, lambda s: _skipped_steps(loop, s, learn_step),
+  state, update_metrics = jax.lax.cond(learn, learn_step, lambda s: _skipped_steps(s, learn_step),
                                        state)
   return state, update_metrics, stepped, episodes, transition, info, finite
 
