@@ -127,8 +127,8 @@ def _good_values(r):
 
 # Fields bound by rules between fields (multiples, the physics' task): drawn together when valid.
 COUPLED = {"task", "algo", "steps", "steps_per_epoch", "num_envs", "episode_length", "warmup_steps",
-           "overlap_evaluation", "physics_iterations", "physics_ls_iterations", "physics",
-           "gym_version"}
+           "overlap_evaluation", "overlap_physics", "physics_iterations", "physics_ls_iterations",
+           "physics", "gym_version"}
 
 
 @st.composite
@@ -143,6 +143,8 @@ def _coupled_valid(draw):
           "num_envs": num_envs, "steps_per_epoch": steps_per_epoch, "steps": steps,
           "warmup_steps": draw(st.one_of(st.none(), st.integers(0, steps))),
           "overlap_evaluation": overlap,
+          # one environment per seed only
+          "overlap_physics": draw(st.booleans()) if num_envs == 1 else False,
           "episode_length": draw(st.integers(1, steps_per_epoch // num_envs if overlap else 1000)),
           "physics_iterations": None, "physics_ls_iterations": None,
           # gym's v2 definition exists for the gym_* tasks only
