@@ -17,7 +17,7 @@ import errno
 import fcntl
 import json
 import os
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -93,15 +93,18 @@ def flatten(record: dict[str, Any]) -> dict[str, Any]:
 
 
 def differences(old: dict[str, Any], new: dict[str, Any], defaults: dict[str, Any],
-                retired: dict[str, Any] | None = None) -> list[str]:
+                retired: dict[str, Any] | None = None, free: Collection[str] = ()) -> list[str]:
   """``"name: old -> new"`` for each setting whose value differs between two run records. A
   setting the old record lacks is taken at its default in ``defaults``: a setting is added with
   the default that keeps the earlier behaviour, so older run folders still resume. ``retired``:
-  settings that no longer exist, with the value at which an old record's is today's behaviour."""
+  settings that no longer exist, with the value at which an old record's is today's behaviour.
+  ``free``: settings left out of the comparison."""
   old, new, defaults = flatten(old), flatten(new), flatten(defaults)
   retired = retired or {}
   out = []
   for name in list(new) + [k for k in old if k not in new and old[k] != retired.get(k, "<unset>")]:
+    if name in free:
+      continue
     before = old.get(name, defaults.get(name, "<unset>"))
     after = new.get(name, "<unset>")
     if before != after:
@@ -114,9 +117,9 @@ def _text(v) -> str:
 
 
 def conflict(folder: Path, record: dict[str, Any], defaults: dict[str, Any],
-             retired: dict[str, Any] | None = None) -> str | None:
+             retired: dict[str, Any] | None = None, free: Collection[str] = ()) -> str | None:
   """Why ``folder`` cannot take the run described by ``record`` (None: it can: it is empty or new,
-  or it holds this very run, finished or not)."""
+  or it holds this very run, finished or not, whatever its settings named in ``free``)."""
   config = folder / "config.json"
   if not config.exists():
     found = [name for name in RUN_FILES if (folder / name).exists()]
@@ -127,7 +130,7 @@ def conflict(folder: Path, record: dict[str, Any], defaults: dict[str, Any],
     return f"{config} cannot be read ({e})"
   if not isinstance(old, dict):
     return f"{config} does not hold a run's settings"
-  diff = differences(old, record, defaults, retired)
+  diff = differences(old, record, defaults, retired, free)
   return f"{folder} holds a run with other settings ({'; '.join(diff)})" if diff else None
 
 

@@ -282,12 +282,17 @@ def _default_record(config: TrainConfig, grid) -> dict:
 RETIRED_SETTINGS = {"gym_model": "v5"}
 """Settings older config.json files may hold, at the value that means today's defaults."""
 
+SCHEDULING_SETTINGS = ("overlap_physics", "physics_threads")
+"""Settings a run may resume with at other values: they change only when and on how many host
+threads the work is done, never a number, nor the state a checkpoint holds. (``overlap_evaluation``
+changes what a checkpoint holds: an epoch's evaluation in flight.)"""
+
 
 def folder_conflict(config: TrainConfig, out_dir, grid: Sequence[dict] | None = None) -> str | None:
   """Why ``out_dir`` cannot hold this run (another run's settings, files without a config.json),
   or None; reads only, so a sweep checks every cell before its first compile."""
   return run_folder.conflict(Path(out_dir), _run_record(config, grid), _default_record(config, grid),
-                             RETIRED_SETTINGS)
+                             RETIRED_SETTINGS, free=SCHEDULING_SETTINGS)
 
 
 def _count(v) -> int:
@@ -544,6 +549,10 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
     if jax.process_index() == 0:  # without the rows past the checkpoint, which are run again
       atomic_write_text(out / "metrics.csv", rows_to_csv(rows))
     log(f"resuming {out} from epoch {first_epoch} (its checkpoint read in {save_times.last_s:.1f}s)")
+    changed = run_folder.differences(json.loads((out / "config.json").read_text()), record,
+                                     _default_record(config, grid), RETIRED_SETTINGS)
+    if changed:  # the folder check let only these through; config.json keeps the first ones
+      log(f"  with other scheduling settings than config.json's ({'; '.join(changed)}): the same numbers")
   else:
     states = init(*inputs)
     if jax.process_index() == 0:

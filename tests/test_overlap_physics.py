@@ -64,6 +64,24 @@ def test_transitions_not_stored_are_learnt_from_as_without_the_overlap(tmp_path,
   assert all(r["nonfinite_transitions"] == 100 for r in overlapped[1])
 
 
+@pytest.mark.slow
+def test_a_run_resumes_with_the_physics_overlapped_and_other_threads_to_the_same_numbers(tmp_path):
+  """Scheduling settings may change on resume (a run stopped plain goes on overlapped, on one
+  thread); overlap_evaluation, which changes what a checkpoint holds, may not."""
+  config = dataclasses.replace(GYM, seeds=1, steps=500)
+  whole = _run(config, tmp_path / "whole")
+  out = tmp_path / "resumed"
+  train_run(config, out, progress=False, log=lambda *a: None, max_chunks=1)
+  lines = []
+  resumed = train_run(dataclasses.replace(config, overlap_physics=True, physics_threads=1), out,
+                      progress=False, log=lines.append)
+  _assert_same_runs(whole, (keys_to_data(resumed.states), resumed.rows))
+  assert any("overlap_physics: false -> true; physics_threads: null -> 1" in line for line in lines), lines
+  with pytest.raises(UserError, match=r"other settings \(overlap_evaluation: false -> true\)"):
+    train_run(dataclasses.replace(config, overlap_evaluation=True), tmp_path / "whole",
+              progress=False, log=lambda *a: None)
+
+
 def test_on_the_device_physics_overlap_changes_nothing(tmp_path):
   """point_mass (pure JAX, no host step): nothing to overlap; the flag leaves the run as it was."""
   config = TrainConfig(task="point_mass", algo="sac", steps=400, warmup_steps=100, hidden_sizes=(16, 16),
