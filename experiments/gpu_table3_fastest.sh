@@ -1,12 +1,17 @@
 #!/usr/bin/env bash
 # One Table 3 program on one GPU (device tool), under the scheduling settings that project fastest
 # on this machine: each candidate below is projected (benchmarks/gpu_projection.sh, a minute or
-# less each), the one with the fewest projected minutes is chosen, and experiments/gpu_table3.sh
-# runs the program with it for what is left of the call's deadline.
+# less each), the one with the fewest projected minutes is chosen if it beats the plain order by
+# MARGIN, and experiments/gpu_table3.sh runs the program with it for what is left of the call's
+# deadline.
 #
 #   bash experiments/gpu_table3_fastest.sh "TASKS:ALGOS"   (one program, e.g. "gym_ant,gym_sparse_ant:mqes_g,mqes_q")
 #   env: DEADLINE_S (545: the whole call, projections included), LIMIT_S (100: each projection's
-#        cap), CANDIDATES (the labels below to project, space separated; default all three)
+#        cap), CANDIDATES (the labels below to project, space separated: "plain overlap_physics";
+#        overlap_both projected 1.7 times slower on an H200, so it is projected only if named),
+#        MARGIN (0.1: another setting is taken only if it projects this share fewer minutes than
+#        plain; one machine's 2-epoch projections of one program vary by about 10%,
+#        benchmarks/results/overlap-physics-h200-20261225/)
 #
 # The candidates change only the order of work on the host and the card, never a number: each is
 # tested bit for bit against the plain order (tests/test_overlap_physics.py). A run keeps the
@@ -25,7 +30,7 @@ declare -A settings_of=(
   [overlap_physics]="--set overlap_physics=true"
   [overlap_both]="--set overlap_physics=true --set overlap_evaluation=true"
 )
-candidates=${CANDIDATES:-"plain overlap_physics overlap_both"}
+candidates=${CANDIDATES:-"plain overlap_physics"}
 for label in $candidates; do
   [ -n "${settings_of[$label]+set}" ] || { echo "unknown candidate '$label': valid are ${!settings_of[*]}" >&2; exit 2; }
 done
@@ -50,10 +55,12 @@ else
       ${settings_of[$label]} --label "$label"
   done
   best=$(python3 -c "
-import json, sys
+import json
 by_label = json.load(open('$OUT/proj/projection.json'))['minutes_by_label']
 measured = {k: v['total'] for k, v in by_label.items() if v.get('total')}
-print(min(measured, key=measured.get) if measured else 'plain')")
+best = min(measured, key=measured.get) if measured else 'plain'
+plain = measured.get('plain')
+print(best if plain is None or measured[best] <= (1 - ${MARGIN:-0.1}) * plain else 'plain')")
   chosen=${settings_of[$best]}
   echo "projected minutes by settings: $(python3 -c "import json; print(json.load(open('$OUT/proj/projection.json'))['minutes_by_label'])"); running with $best ('$chosen')" \
     | tee -a "$OUT/proj/choice.txt"
