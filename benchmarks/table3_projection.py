@@ -266,6 +266,19 @@ def merge_rows(path: Path, rows: list[dict], meta: dict) -> dict:
   return data
 
 
+def fastest_label(minutes_by_label: dict[str, dict], baseline: str = "plain", margin: float = 0.1) -> str:
+  """The label of ``minutes_by_label`` (a projection.json's) with the fewest projected minutes,
+  if it beats ``baseline``'s by at least ``margin`` of them; else ``baseline`` (also when no
+  label was measured). A projection of one program varies by about 10% between runs on one
+  machine (benchmarks/results/overlap-physics-h200-20261225/), so a smaller lead is noise."""
+  measured = {k: v["total"] for k, v in minutes_by_label.items() if v.get("total")}
+  if not measured:
+    return baseline
+  best = min(measured, key=measured.get)
+  base = measured.get(baseline)
+  return best if base is None or measured[best] <= (1 - margin) * base else baseline
+
+
 def program_specs(task_sets: list[str] | None, algo_groups: str | None) -> list[tuple[list | None, list | None]]:
   """(tasks, algos) of each program to measure: each task set (comma-separated; ``TASKS:ALGOS``
   gives that set its own comma-separated algorithms, one program) with each of ``algo_groups``
@@ -306,7 +319,14 @@ def main(argv=None) -> int:
   parser.add_argument("--merge", nargs="*", default=None, metavar="JSON",
                       help="only merge these projection.json files' rows into --out's, then exit")
   parser.add_argument("--gradient-steps", action="store_true", help="also time the gradient steps alone")
+  parser.add_argument("--fastest", default=None, metavar="JSON",
+                      help="only print the label of this projection.json that projects fewest minutes, "
+                           "if it is --margin ahead of 'plain' (else 'plain'), then exit")
+  parser.add_argument("--margin", type=float, default=0.1)
   ns = parser.parse_args(argv)
+  if ns.fastest is not None:
+    print(fastest_label(json.loads(Path(ns.fastest).read_text())["minutes_by_label"], margin=ns.margin))
+    return 0
   today = datetime.date.today()
   out = Path(ns.out or f"benchmarks/results/table3-projection-{card_name()}-{today:%Y%m%d}")
   if ns.merge is not None:

@@ -24,6 +24,7 @@
 # results as gpu_table3.sh returns them.
 set -u
 start=$(date +%s)
+source benchmarks/device_setup.sh || exit 1  # (the calls below skip its install)
 spec=$1; deadline=${DEADLINE_S:-545}
 declare -A settings_of=(
   [plain]=""
@@ -54,13 +55,7 @@ else
     LIMIT_S=${LIMIT_S:-100} bash benchmarks/gpu_projection.sh "$spec" "" --epochs-per-chunk 2 \
       ${settings_of[$label]} --label "$label"
   done
-  best=$(python3 -c "
-import json
-by_label = json.load(open('$OUT/proj/projection.json'))['minutes_by_label']
-measured = {k: v['total'] for k, v in by_label.items() if v.get('total')}
-best = min(measured, key=measured.get) if measured else 'plain'
-plain = measured.get('plain')
-print(best if plain is None or measured[best] <= (1 - ${MARGIN:-0.1}) * plain else 'plain')")
+  best=$(python3 -m benchmarks.table3_projection --fastest "$OUT/proj/projection.json" --margin "${MARGIN:-0.1}")
   chosen=${settings_of[$best]}
   echo "projected minutes by settings: $(python3 -c "import json; print(json.load(open('$OUT/proj/projection.json'))['minutes_by_label'])"); running with $best ('$chosen')" \
     | tee -a "$OUT/proj/choice.txt"

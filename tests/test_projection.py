@@ -57,6 +57,22 @@ def test_labelled_rows_are_totalled_apart_from_the_sweeps_own(tmp_path):
   assert json.loads((tmp_path / "projection.json").read_text()) == data
 
 
+def test_the_fastest_settings_are_taken_only_a_margin_ahead_of_the_plain_order(tmp_path, capsys):
+  """The H200's measured Humanoid rows: 2.9 minutes apart between two plain runs, so a 4% lead is
+  noise and the plain order is kept; a 15% lead is taken; nothing measured keeps the plain order."""
+  minutes = lambda **totals: {k: {"total": v, "longest": v} for k, v in totals.items()}
+  assert proj.fastest_label(minutes(plain=18.2, overlap_physics=17.4)) == "plain"
+  assert proj.fastest_label(minutes(plain=28.4, overlap_physics=24.2)) == "overlap_physics"
+  assert proj.fastest_label(minutes(plain=10.4, overlap_physics=11.4, overlap_both=17.8)) == "plain"
+  assert proj.fastest_label(minutes(plain=18.2, overlap_physics=17.4), margin=0.0) == "overlap_physics"
+  assert proj.fastest_label({"plain": {"total": None}}) == "plain"
+  assert proj.fastest_label(minutes(overlap_physics=17.4)) == "overlap_physics"  # no plain row: the one measured
+  path = tmp_path / "projection.json"
+  path.write_text(json.dumps({"programs": [], "minutes_by_label": minutes(plain=28.4, overlap_physics=24.2)}))
+  assert proj.main(["--fastest", str(path)]) == 0
+  assert capsys.readouterr().out.strip() == "overlap_physics"
+
+
 def test_lanes_run_at_once_so_the_total_is_the_longest_lanes():
   row = lambda program, minutes, lane: {"program": program, "projected_minutes": minutes, "lane": lane}
   rows = [row("standup", 4.0, 1), row("hopper", 9.0, 1), row("ant", 22.0, 2), row("pusher", 12.0, 1)]
