@@ -549,8 +549,9 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
     if jax.process_index() == 0:  # without the rows past the checkpoint, which are run again
       atomic_write_text(out / "metrics.csv", rows_to_csv(rows))
     log(f"resuming {out} from epoch {first_epoch} (its checkpoint read in {save_times.last_s:.1f}s)")
-    changed = run_folder.differences(json.loads((out / "config.json").read_text()), record,
-                                     _default_record(config, grid), RETIRED_SETTINGS)
+    recorded = out / "config.json"
+    changed = recorded.exists() and run_folder.differences(
+        json.loads(recorded.read_text()), record, _default_record(config, grid), RETIRED_SETTINGS)
     if changed:  # the folder check let only these through; config.json keeps the first ones
       log(f"  with other scheduling settings than config.json's ({'; '.join(changed)}): the same numbers")
   else:
