@@ -34,6 +34,7 @@ from mqes_jax.atomic_files import (
 from mqes_jax.config import TrainConfig
 from mqes_jax.envs import task_backend
 from mqes_jax.envs.physics import host_batches, threads_per_shard
+from mqes_jax.field_names import RESUMABLE_SCHEDULING_FIELDS
 from mqes_jax.members import (  # grid_members, member_inputs: also imported from here
     behaviour_algos,
     grid_members,
@@ -282,17 +283,12 @@ def _default_record(config: TrainConfig, grid) -> dict:
 RETIRED_SETTINGS = {"gym_model": "v5"}
 """Settings older config.json files may hold, at the value that means today's defaults."""
 
-SCHEDULING_SETTINGS = ("overlap_physics", "physics_threads")
-"""Settings a run may resume with at other values: they change only when and on how many host
-threads the work is done, never a number, nor the state a checkpoint holds. (``overlap_evaluation``
-changes what a checkpoint holds: an epoch's evaluation in flight.)"""
-
 
 def folder_conflict(config: TrainConfig, out_dir, grid: Sequence[dict] | None = None) -> str | None:
   """Why ``out_dir`` cannot hold this run (another run's settings, files without a config.json),
   or None; reads only, so a sweep checks every cell before its first compile."""
   return run_folder.conflict(Path(out_dir), _run_record(config, grid), _default_record(config, grid),
-                             RETIRED_SETTINGS, free=SCHEDULING_SETTINGS)
+                             RETIRED_SETTINGS, free=RESUMABLE_SCHEDULING_FIELDS)
 
 
 def _count(v) -> int:

@@ -17,11 +17,10 @@ import numpy as np
 
 from mqes_jax import paper_results
 from mqes_jax.atomic_files import is_whole_row
-from mqes_jax.field_names import PHYSICS_FIELDS
+from mqes_jax.field_names import PHYSICS_FIELDS, SCHEDULING_FIELDS
 
-IGNORED_CONFIG_FIELDS = frozenset({"seed", "seeds", "epochs_per_chunk", "overlap_evaluation",
-                                   "overlap_physics", "out", "out_dir", "q_bound_factor",
-                                   "stop_diverged"})
+IGNORED_CONFIG_FIELDS = frozenset({"seed", "seeds", "epochs_per_chunk", "out", "out_dir",
+                                   "q_bound_factor", "stop_diverged", *SCHEDULING_FIELDS})
 """Config fields that never distinguish cells: runs differing only in these are merged (seeds
 pooled). The divergence settings change only which seeds are flagged diverged (each by its own
 metrics.csv) and what a diverged one does after, never a seed that is kept."""
