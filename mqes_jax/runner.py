@@ -512,56 +512,120 @@ def member_program(config: TrainConfig, grid, num_members: int, devices=None, lo
   return MemberProgram(trainer=trainer, mesh=mesh, init=init, chunk=chunk)
 
 
+def _finished_run(config: TrainConfig, out: Path) -> RunResult:
+  """The run that ``out`` holds, finished: its summary and rows, nothing recomputed."""
+  return RunResult(summary=json.loads((out / "summary.json").read_text()),
+                   rows=_read_rows(out / "metrics.csv", config.num_epochs), skipped=True,
+                   epoch=config.num_epochs, epochs_run=0)
+
+
+class _Start(NamedTuple):
+  """Where a call of ``train_run`` starts: the members' states, their epoch, the rows before it."""
+
+  states: Any
+  epoch: int
+  rows: list[dict]
+
+
+def _start(config: TrainConfig, out: Path, grid, program: MemberProgram, inputs,
+           save_times: _SaveTimes, log) -> _Start:
+  """The newest readable checkpoint in ``out`` with its metrics rows (those past it dropped: they
+  are run again), its read timed into ``save_times``; or, where there is none, fresh states, with
+  config.json written."""
+  from mqes_jax import checkpoint
+
+  record = _run_record(config, grid)
+  if not checkpoint.latest_epoch(out):
+    if jax.process_index() == 0:
+      atomic_write_text(out / "config.json", json.dumps(record, indent=2) + "\n")
+    return _Start(states=program.init(*inputs), epoch=0, rows=[])
+  like = jax.eval_shape(program.init, *inputs)
+  t_read = time.perf_counter()
+  states, epoch = checkpoint.restore_newest_readable(out, like, log)
+  states = jax.device_put(states, seed_sharding(program.mesh))
+  save_times.record(time.perf_counter() - t_read, epoch)  # a save writes what this read
+  rows = _read_rows(out / "metrics.csv", epoch)
+  if jax.process_index() == 0:
+    atomic_write_text(out / "metrics.csv", rows_to_csv(rows))
+  log(f"resuming {out} from epoch {epoch} (its checkpoint read in {save_times.last_s:.1f}s)")
+  recorded = out / "config.json"
+  changed = recorded.exists() and run_folder.differences(
+      json.loads(recorded.read_text()), record, _default_record(config, grid), RETIRED_SETTINGS)
+  if changed:  # the folder check let only these through; config.json keeps the first ones
+    log(f"  with other scheduling settings than config.json's ({'; '.join(changed)}): the same numbers")
+  return _Start(states=states, epoch=epoch, rows=rows)
+
+
+def checkpoint_due(config: TrainConfig, epoch: int, since_save_s: float, save_times: _SaveTimes,
+                   checkpoint_every_s: float | None, seconds_left: float | None) -> bool:
+  """Whether to checkpoint after the chunk that ended at ``epoch`` (not the run's last), this
+  process's view (``agreed`` makes it all processes').
+
+  Periodic: once ``checkpoint_every_s`` have passed since the last save and, unless it is 0, at
+  least (1 / SAVE_SHARE - 1) times that save's seconds. Under a deadline (``seconds_left`` not
+  None), also at the end of warm-up (the first learning chunk, far slower than the warm-up ones,
+  cannot be predicted from them and may be cut), and where a save's price, scaled up from a
+  smaller one, would stop the run early (``_SaveTimes.worth_measuring``)."""
+  periodic = checkpoint_every_s is not None and since_save_s >= checkpoint_every_s and (
+      checkpoint_every_s == 0 or since_save_s >= (1 / SAVE_SHARE - 1) * save_times.last_s)
+  if periodic or seconds_left is None:
+    return periodic
+  ends_warmup = epoch - config.chunk_epochs < config.warmup_epochs <= epoch
+  return ends_warmup or save_times.worth_measuring(epoch, seconds_left)
+
+
+def _summary(config: TrainConfig, trainer: Trainer, members: list[dict], grid, rows: list[dict],
+             out: Path, devices: int, compile_s: float, run_s: float, wall_s: float,
+             steps_run: int) -> dict:
+  """summary.json's content for a finished run."""
+  # each member's last evaluation (rows are in epoch order; NaN: no evaluation that epoch)
+  final = {member_key(r, members[0]): r["eval_return"] for r in rows if not math.isnan(r["eval_return"])}
+  return {
+      "task": "+".join(trainer.member_tasks),  # e.g. "ant+sparse_ant" for a paired program
+      "algo": "+".join(trainer.behaviour_algos),
+      "seeds": [m["seed"] for m in members],
+      **({"grid": [{k: v for k, v in m.items() if k != "seed"} for m in members]} if grid else {}),
+      "final_eval_return": [final.get(member_key(m, members[0])) for m in members],
+      # members with a non-finite loss, Q-value or transition, or |Q| past the bound, and the
+      # first epoch it happened
+      "diverged": diverged_members(rows, members),
+      "env_steps_per_seed": config.steps,
+      "compile_s": round(compile_s, 2),
+      "run_s": round(run_s, 2),
+      "wall_s": round(wall_s, 2),
+      "env_steps_per_s": round(steps_run * len(members) / max(run_s, 1e-9), 1),
+      "devices": devices,
+      "device_kind": jax.devices()[0].device_kind,
+      "physics": task_backend(config.task, config.physics),  # the backend that ran (None: no physics)
+      "out": str(out),
+  }
+
+
 def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, progress: bool, log,
                      checkpoint_every_s, devices, max_chunks, stop_at) -> RunResult:
   """``train_run`` in a folder that is this run's alone: empty, or holding this very run."""
   from mqes_jax import checkpoint
 
-  record = _run_record(config, grid)
   if (out / "summary.json").exists():
     log(f"{out}: already finished; skipping")
-    return RunResult(summary=json.loads((out / "summary.json").read_text()),
-                     rows=_read_rows(out / "metrics.csv", config.num_epochs), skipped=True,
-                     epoch=config.num_epochs, epochs_run=0)
+    return _finished_run(config, out)
 
   n = len(members)
   t_start = time.perf_counter()
   program = member_program(config, grid, n, devices, log)
-  trainer, mesh, init = program.trainer, program.mesh, program.init
+  trainer, mesh = program.trainer, program.mesh
   item_bytes = replay_buffer.bytes_per_item(trainer.transition_spec)
   log(f"replay buffer: {n} members (seeds x grid) x {config.capacity:,} transitions x {item_bytes} B = "
       f"{n * config.capacity * item_bytes / 2**20:,.1f} MiB")
-
-  inputs = member_inputs(config, members)
-  first_epoch, rows = 0, []
   save_times = _SaveTimes()
-  if checkpoint.latest_epoch(out):
-    like = jax.eval_shape(init, *inputs)
-    t_read = time.perf_counter()
-    states, first_epoch = checkpoint.restore_newest_readable(out, like, log)
-    states = jax.device_put(states, seed_sharding(mesh))
-    save_times.record(time.perf_counter() - t_read, first_epoch)  # a save writes what this read
-    rows = _read_rows(out / "metrics.csv", first_epoch)
-    if jax.process_index() == 0:  # without the rows past the checkpoint, which are run again
-      atomic_write_text(out / "metrics.csv", rows_to_csv(rows))
-    log(f"resuming {out} from epoch {first_epoch} (its checkpoint read in {save_times.last_s:.1f}s)")
-    recorded = out / "config.json"
-    changed = recorded.exists() and run_folder.differences(
-        json.loads(recorded.read_text()), record, _default_record(config, grid), RETIRED_SETTINGS)
-    if changed:  # the folder check let only these through; config.json keeps the first ones
-      log(f"  with other scheduling settings than config.json's ({'; '.join(changed)}): the same numbers")
-  else:
-    states = init(*inputs)
-    if jax.process_index() == 0:
-      atomic_write_text(out / "config.json", json.dumps(record, indent=2) + "\n")
-
+  states, first_epoch, rows = _start(config, out, grid, program, member_inputs(config, members),
+                                     save_times, log)
   if jax.process_index() == 0 and not (out / run_folder.PARAMS_SPEC).exists():
     spec = params_spec(trainer, n)  # load_params restores from it without building the task
     atomic_write_text(out / run_folder.PARAMS_SPEC, json.dumps(spec, indent=2) + "\n")
 
   chunk_epochs = config.chunk_epochs
-  chunk = program.chunk
-  compiled = chunk.lower(states, jnp.int32(0)).compile()
+  compiled = program.chunk.lower(states, jnp.int32(0)).compile()
   compile_s = time.perf_counter() - t_start
   log(f"compiled in {compile_s:.1f}s; {config.num_epochs} epochs in chunks of {chunk_epochs} "
       f"on {mesh.devices.size} device(s)")
@@ -616,18 +680,10 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
     last_eval = metrics["eval_return"][-1]
     bar.update(epoch * config.steps_per_epoch, float(np.nanmean(last_eval)) if np.isfinite(last_eval).any() else None,
                this_chunk_s)
-    since = time.perf_counter() - last_save
-    due = checkpoint_every_s is not None and since >= checkpoint_every_s and (
-        checkpoint_every_s == 0 or since >= (1 / SAVE_SHARE - 1) * save_times.last_s)
-    # Under a deadline, also keep the end of warm-up: the first learning chunk, far slower than the
-    # warm-up ones, cannot be predicted from them and may be cut. And measure a save again where
-    # its price, scaled up from a smaller one, would stop the run early.
-    due = agreed(due or (stop_at is not None and (
-        epoch - chunk_epochs < config.warmup_epochs <= epoch
-        or (epoch < config.num_epochs and save_times.worth_measuring(epoch, stop_at - time.time())))))
     if epoch >= config.num_epochs:
       checkpoint.save(out, epoch, states, final=True)
-    elif due:
+    elif agreed(checkpoint_due(config, epoch, time.perf_counter() - last_save, save_times,
+                               checkpoint_every_s, None if stop_at is None else stop_at - time.time())):
       chunk_line += f"; checkpoint {save_state(states, epoch):.1f}s"
       last_save = time.perf_counter()
     if not progress:  # logs (e.g. a device run's) keep the time of one sequential step, chunk by chunk
@@ -644,27 +700,8 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
                      epoch=epoch, epochs_run=epoch - first_epoch,
                      last_chunk_s_per_epoch=last_chunk_s_per_epoch)
 
-  # each member's last evaluation (rows are in epoch order; NaN: no evaluation that epoch)
-  final = {member_key(r, members[0]): r["eval_return"] for r in rows if not math.isnan(r["eval_return"])}
-  summary = {
-      "task": "+".join(trainer.member_tasks),  # e.g. "ant+sparse_ant" for a paired program
-      "algo": "+".join(trainer.behaviour_algos),
-      "seeds": [m["seed"] for m in members],
-      **({"grid": [{k: v for k, v in m.items() if k != "seed"} for m in members]} if grid else {}),
-      "final_eval_return": [final.get(member_key(m, members[0])) for m in members],
-      # members with a non-finite loss, Q-value or transition, or |Q| past the bound, and the
-      # first epoch it happened
-      "diverged": diverged_members(rows, members),
-      "env_steps_per_seed": config.steps,
-      "compile_s": round(compile_s, 2),
-      "run_s": round(run_s, 2),
-      "wall_s": round(time.perf_counter() - t_start, 2),
-      "env_steps_per_s": round(steps_run * n / max(run_s, 1e-9), 1),
-      "devices": int(mesh.devices.size),
-      "device_kind": jax.devices()[0].device_kind,
-      "physics": task_backend(config.task, config.physics),  # the backend that ran (None: no physics)
-      "out": str(out),
-  }
+  summary = _summary(config, trainer, members, grid, rows, out, int(mesh.devices.size), compile_s,
+                     run_s, time.perf_counter() - t_start, steps_run)
   if summary["diverged"]:  # the last lines of a log must not read as a normal run
     log(f"warning: {len(summary['diverged'])} of {n} member(s) diverged (summary.json lists them): "
         + "; ".join(member_name({k: e[k] for k in members[0]}) for e in summary["diverged"]))

@@ -832,6 +832,24 @@ def test_a_checkpoint_is_priced_from_the_latest_one_not_from_the_fixed_costs_of_
   assert all(times.predict(e) <= cost(10) / 10 * e for e in (900, 1000, 5000))
 
 
+def test_checkpoint_due_periodic_share_and_the_end_of_warm_up_under_a_deadline():
+  """CFG: 9 epochs in chunks of 3, warm-up 2 epochs. Periodic saves wait for checkpoint_every_s
+  and for 9 times the last save (2 s: 18 s); under a deadline the chunk that ends warm-up (epoch
+  3) is kept too, a later one not (no save measured yet, so none is worth measuring)."""
+  from mqes_jax.runner import _SaveTimes, checkpoint_due
+
+  times = _SaveTimes()
+  times.record(2.0, 3)
+  assert not checkpoint_due(CFG, 6, 17.9, times, 1.0, None)
+  assert checkpoint_due(CFG, 6, 18.0, times, 1.0, None)
+  assert checkpoint_due(CFG, 6, 0.0, times, 0, None)  # 0: after every chunk
+  assert not checkpoint_due(CFG, 3, 1e6, times, None, None)  # None: only where the run stops
+  fresh = _SaveTimes()
+  assert checkpoint_due(CFG, 3, 0.0, fresh, None, 100.0)
+  assert not checkpoint_due(CFG, 6, 0.0, fresh, None, 100.0)
+  assert not checkpoint_due(CFG, 3, 0.0, fresh, None, None)
+
+
 def test_periodic_checkpoints_take_at_most_a_tenth_of_the_run(tmp_path, monkeypatch):
   import mqes_jax.runner as runner_module
 
