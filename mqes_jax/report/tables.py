@@ -249,74 +249,70 @@ def paper_table_lines(tasks: list[str], groups, by_key: dict, order: list[dict])
   return lines
 
 
-def write_tables(results: list[dict], out: Path, last_epochs: int, bootstrap: int, seed: int,
-                 iqm_method: str) -> dict[str, Path]:
-  tasks = sorted({r["task"] for r in results}, key=_task_rank)
-  groups = _column_groups(results)
-  by_key = {(r["task"], r["label"]): r for r in results}
-  paper_label = paper_results.LABEL
-
-  columns, rows = _wide_table(tasks, groups, by_key)
-  paths = {"results_csv": out / "results.csv"}
-  _write_csv(paths["results_csv"], columns, rows)
-
-  # --- cells.csv / scores.csv: long form
+def _long_form_csvs(results: list[dict], out: Path) -> dict[str, Path]:
+  """cells.csv (one row per cell) and scores.csv (one row per seed of a cell)."""
   cell_cols = ["task", "algo", "label", "seeds", "seeds_expected", "seed_ids", "diverged_seeds",
                "steps_min", "steps_max", "budget", "complete", "status", "mean", "std", "iqm",
                "iqm_lo", "iqm_hi", "paper_mean", "paper_std", "paper_budget", "sources"]
-  paths["cells_csv"] = out / "cells.csv"
+  paths = {"cells_csv": out / "cells.csv", "scores_csv": out / "scores.csv"}
   _write_csv(paths["cells_csv"], cell_cols,
              [r | {"seed_ids": " ".join(map(str, r["seed_ids"])), "sources": " ".join(r["sources"]),
                    "diverged_seeds": " ".join(map(str, r["diverged"])),
                    "paper_budget": r["paper_budget"] or ""} for r in results])
-  score_rows = []
-  for r in results:
-    for s, (score, used) in r["scores"].items():
-      score_rows.append({"task": r["task"], "label": r["label"], "seed": s, "score": score,
-                         "evals_used": used, "diverged": r["diverged"].get(s, "")})
-  paths["scores_csv"] = out / "scores.csv"
+  score_rows = [{"task": r["task"], "label": r["label"], "seed": s, "score": score,
+                 "evals_used": used, "diverged": r["diverged"].get(s, "")}
+                for r in results for s, (score, used) in r["scores"].items()]
   _write_csv(paths["scores_csv"], ["task", "label", "seed", "score", "evals_used", "diverged"],
              score_rows)
+  return paths
 
-  # --- results.md
+
+def _cell_texts(r: dict | None) -> list[str]:
+  """A cell's three columns of results.md: mean ± std, IQM [95% CI], seeds and steps reached."""
+  if r is None:
+    return ["—", "—", "—"]
+  mark = "" if r["complete"] else f" {INCOMPLETE_MARK}"
+  mark += f" {DIVERGED_MARK}" if r["diverged"] else ""
+  lo, hi = r["steps_min"], r["steps_max"]
+  steps = _steps_text(lo) if lo == hi else f"{_steps_text(lo)}–{_steps_text(hi)}"
+  where = f"{r['seeds']}/{r['seeds_expected']} seeds, {steps} of {_steps_text(r['budget'])}"
+  if r["diverged"]:
+    where += f" ({len(r['diverged'])} diverged, left out)"
+  if not r["complete"]:
+    where += " (incomplete)"
+  return [mean_std_text(r["mean"], r["std"]) + mark,
+          iqm_text(r["iqm"], r["iqm_lo"], r["iqm_hi"]) + mark, where]
+
+
+def _results_table_lines(tasks: list[str], groups, by_key: dict) -> list[str]:
+  """results.md's table: a row per task, each label's columns and the paper's value beside them."""
   header = ["task", "paper budget"]
   for algo, labels in groups:
     for label in labels:
       header += [f"{label} mean ± std", f"{label} IQM [95% CI]", f"{label} seeds, steps"]
     if _has_paper(algo, tasks):
-      header.append(f"{algo} {paper_label}")
-  lines = ["# Results at the budget", "",
-           "| " + " | ".join(header) + " |", "| " + " | ".join("---" for _ in header) + " |"]
+      header.append(f"{algo} {paper_results.LABEL}")
+  lines = ["| " + " | ".join(header) + " |", "| " + " | ".join("---" for _ in header) + " |"]
   for task in tasks:
-    cells = [task, (_steps_text(paper_results.paper_budget(task))
-                    if paper_results.paper_budget(task) else "—")]
+    budget = paper_results.paper_budget(task)
+    cells = [task, _steps_text(budget) if budget else "—"]
     for algo, labels in groups:
       for label in labels:
-        r = by_key.get((task, label))
-        if r is None:
-          cells += ["—", "—", "—"]
-          continue
-        mark = "" if r["complete"] else f" {INCOMPLETE_MARK}"
-        mark += f" {DIVERGED_MARK}" if r["diverged"] else ""
-        lo, hi = r["steps_min"], r["steps_max"]
-        steps = _steps_text(lo) if lo == hi else f"{_steps_text(lo)}–{_steps_text(hi)}"
-        where = f"{r['seeds']}/{r['seeds_expected']} seeds, {steps} of {_steps_text(r['budget'])}"
-        if r["diverged"]:
-          where += f" ({len(r['diverged'])} diverged, left out)"
-        if not r["complete"]:
-          where += " (incomplete)"
-        cells += [mean_std_text(r["mean"], r["std"]) + mark,
-                  iqm_text(r["iqm"], r["iqm_lo"], r["iqm_hi"]) + mark, where]
+        cells += _cell_texts(by_key.get((task, label)))
       if _has_paper(algo, tasks):
         p = paper_results.paper_value(task, algo)
         cells.append(mean_std_text(*p) if p else "—")
     lines.append("| " + " | ".join(cells) + " |")
+  return lines
+
+
+def _method_lines(last_epochs: int, bootstrap: int, seed: int, iqm_method: str) -> list[str]:
+  """How the table's numbers are made, and what its marks mean."""
   iqm_desc = ("scipy.stats.trim_mean(scores, 0.25), as in rliable: floor(n/4) scores dropped at "
               "each end"
               if iqm_method == "trim" else
               "mean over the quantile range [0.25, 0.75], boundary scores fractionally weighted")
-  lines += [
-      "",
+  return [
       ("Score of a seed: the mean eval_return (undiscounted return of deterministic evaluation "
        f"episodes) over its last {last_epochs} evaluations, i.e. at the budget (or at the last "
        "step reached, for incomplete cells). mean ± std: over seeds, sample std (ddof=1). IQM: "
@@ -327,29 +323,32 @@ def write_tables(results: list[dict], out: Path, last_epochs: int, bootstrap: in
       (f"{INCOMPLETE_MARK} incomplete: fewer steps than the configured budget or fewer seeds than "
        "configured; these are not final results."),
       f"{DIVERGED_MARK} diverged seeds: {DIVERGED_RULE} (under \"Diverged seeds\").",
-      (f"{paper_label}: {paper_results.SOURCE}. Brax's MJX tasks (names without gym_) differ "
+      (f"{paper_results.LABEL}: {paper_results.SOURCE}. Brax's MJX tasks (names without gym_) differ "
        "from the paper's in observations and dynamics, so their values compare only loosely; "
        "Gymnasium's v5 tasks (gym_*) differ from v2 as docs/gym_tasks.md lists."),
   ]
-  order = orderings(results, bootstrap, seed)
-  if order:
-    lines += ["", "## The paper's orderings", "",
-              "| task | claim | seeds | mean difference [95% CI] | our runs |",
-              "| --- | --- | --- | --- | --- |"]
-    for o in order:
-      diff = ("—" if not math.isfinite(o["difference"])
-              else iqm_text(o["difference"], o["lo"], o["hi"]))
-      lines.append(f"| {o['task']} | {o['claim']} | {o['seeds']} | {diff} | {o['verdict']} |")
-    lines += ["", ("Claim \"A >= B\" (paper, Table 3) against the 95% percentile interval of "
-                   f"mean(A) - mean(B) over seeds' scores ({bootstrap} bootstrap resamples, each "
-                   "algorithm's seeds resampled on their own): supports = interval above 0, "
-                   "contradicts = below 0, cannot tell = it covers 0.")]
-  paths["paper_table_md"] = out / "paper_table.md"
-  atomic_write_text(paths["paper_table_md"],
-                    "\n".join(paper_table_lines(tasks, groups, by_key, order)) + "\n")
-  paths["orderings_csv"] = out / "orderings.csv"
-  _write_csv(paths["orderings_csv"],
-             ["task", "claim", "seeds", "difference", "lo", "hi", "verdict"], order)
+
+
+def _orderings_lines(order: list[dict], bootstrap: int) -> list[str]:
+  """results.md's section on the paper's orderings (none: no lines)."""
+  if not order:
+    return []
+  lines = ["", "## The paper's orderings", "",
+           "| task | claim | seeds | mean difference [95% CI] | our runs |",
+           "| --- | --- | --- | --- | --- |"]
+  for o in order:
+    diff = ("—" if not math.isfinite(o["difference"])
+            else iqm_text(o["difference"], o["lo"], o["hi"]))
+    lines.append(f"| {o['task']} | {o['claim']} | {o['seeds']} | {diff} | {o['verdict']} |")
+  return lines + ["", ("Claim \"A >= B\" (paper, Table 3) against the 95% percentile interval of "
+                       f"mean(A) - mean(B) over seeds' scores ({bootstrap} bootstrap resamples, each "
+                       "algorithm's seeds resampled on their own): supports = interval above 0, "
+                       "contradicts = below 0, cannot tell = it covers 0.")]
+
+
+def _caveat_lines(results: list[dict]) -> list[str]:
+  """results.md's closing sections: incomplete cells, diverged seeds, the cells' notes."""
+  lines = []
   incomplete = [r for r in results if not r["complete"]]
   if incomplete:
     lines += ["", "## Incomplete cells", ""]
@@ -361,6 +360,31 @@ def write_tables(results: list[dict], out: Path, last_epochs: int, bootstrap: in
   notes = [(r, n) for r in results for n in r["notes"]]
   if notes:
     lines += ["", "## Notes", ""] + [f"- {r['task']} / {r['label']}: {n}" for r, n in notes]
+  return lines
+
+
+def write_tables(results: list[dict], out: Path, last_epochs: int, bootstrap: int, seed: int,
+                 iqm_method: str) -> dict[str, Path]:
+  """The report's tables in ``out``: results.csv (wide), cells.csv and scores.csv (long),
+  orderings.csv, results.md and paper_table.md; returns their paths by name."""
+  tasks = sorted({r["task"] for r in results}, key=_task_rank)
+  groups = _column_groups(results)
+  by_key = {(r["task"], r["label"]): r for r in results}
+  order = orderings(results, bootstrap, seed)
+
+  columns, rows = _wide_table(tasks, groups, by_key)
+  paths = {"results_csv": out / "results.csv"}
+  _write_csv(paths["results_csv"], columns, rows)
+  paths |= _long_form_csvs(results, out)
+  paths["orderings_csv"] = out / "orderings.csv"
+  _write_csv(paths["orderings_csv"],
+             ["task", "claim", "seeds", "difference", "lo", "hi", "verdict"], order)
+  paths["paper_table_md"] = out / "paper_table.md"
+  atomic_write_text(paths["paper_table_md"],
+                    "\n".join(paper_table_lines(tasks, groups, by_key, order)) + "\n")
+  lines = (["# Results at the budget", ""] + _results_table_lines(tasks, groups, by_key) + [""]
+           + _method_lines(last_epochs, bootstrap, seed, iqm_method)
+           + _orderings_lines(order, bootstrap) + _caveat_lines(results))
   paths["results_md"] = out / "results.md"
   atomic_write_text(paths["results_md"], "\n".join(lines) + "\n")
   return paths
