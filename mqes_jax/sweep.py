@@ -77,11 +77,10 @@ class Sweep:
   cells: tuple[Cell, ...]
 
 
-def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
-  """Parses and validates a sweep file (nothing compiles); ``overrides`` win over the file."""
-  path = Path(path)
+def _read_spec(path: Path) -> dict:
+  """The sweep file's TOML, or a UserError that says why it cannot be had."""
   try:
-    spec = tomllib.loads(path.read_text())
+    return tomllib.loads(path.read_text())
   except FileNotFoundError:
     raise UserError(f"sweep file {str(path)!r} does not exist") from None
   except tomllib.TOMLDecodeError as e:
@@ -89,14 +88,15 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
   except (OSError, UnicodeDecodeError) as e:  # a folder, no permission, not text
     why = getattr(e, "strerror", None) or e
     raise UserError(f"sweep file {str(path)!r} cannot be read: {why}") from None
-  overrides = dict(overrides or {})
+
+
+def _check_spec(path: Path, spec: dict) -> None:
+  """The file's structure, checked before any cell is built (ValueError naming the bad part)."""
+  from mqes_jax.members import GRID_ALGO, GRID_TASK
+
   unknown = sorted(set(spec) - TOP_KEYS)
   if unknown:
     raise ValueError(f"{path}: unknown key(s) {unknown}; valid: {sorted(TOP_KEYS)}")
-  for key in ("tasks", "algos", "seeds", "seed", "out", "share_programs"):
-    if overrides.get(key) is not None:
-      spec[key] = overrides.pop(key)
-  name = spec.get("name", path.stem)
   tasks, algos = list(spec.get("tasks", [])), list(spec.get("algos", []))
   if not tasks or not algos:
     raise ValueError(f"{path}: needs non-empty 'tasks' and 'algos' lists")
@@ -108,10 +108,6 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
   for k, v in grid_spec.items():
     if not isinstance(v, list) or not v:
       raise ValueError(f"{path}: grid.{k} must be a non-empty list, got {v!r}")
-  grid = tuple(dict(zip(grid_spec, values)) for values in itertools.product(*grid_spec.values())) if grid_spec else ()
-
-  from mqes_jax.members import GRID_ALGO, GRID_TASK, grid_members, shared_program_grid
-
   for field, where in ((GRID_ALGO, "algorithms in 'algos'"), (GRID_TASK, "tasks in 'tasks'")):
     if field in grid_spec:
       raise ValueError(f"{path}: grid.{field} is not allowed; list {where} (and set share_programs)")
@@ -126,6 +122,24 @@ def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
   share = spec.get("share_programs", False)
   if not isinstance(share, bool):
     raise ValueError(f"{path}: share_programs must be true or false, got {share!r}")
+
+
+def load_sweep(path, overrides: dict[str, Any] | None = None) -> Sweep:
+  """Parses and validates a sweep file (nothing compiles); ``overrides`` win over the file."""
+  from mqes_jax.members import grid_members, shared_program_grid
+
+  path = Path(path)
+  spec = _read_spec(path)
+  overrides = dict(overrides or {})
+  for key in ("tasks", "algos", "seeds", "seed", "out", "share_programs"):
+    if overrides.get(key) is not None:
+      spec[key] = overrides.pop(key)
+  _check_spec(path, spec)
+  name = spec.get("name", path.stem)
+  tasks, algos = list(spec["tasks"]), list(spec["algos"])
+  grid_spec = spec.get("grid", {})
+  grid = tuple(dict(zip(grid_spec, values)) for values in itertools.product(*grid_spec.values())) if grid_spec else ()
+  share = spec.get("share_programs", False)
   # share_programs: every algorithm of a task in one program (see train.make_trainer)
   groups = [list(algos)] if share else [[a] for a in algos]
 
