@@ -251,21 +251,26 @@ def _run_units(run: Path, config: dict) -> list[tuple[dict, dict[Any, SeedData],
       else:
         point[key_of(col)] = _grid_value(text)
         forced.append(key_of(col))
-    by_seed: dict[Any, list[dict]] = {}
-    for r in group_rows:
-      by_seed.setdefault(_grid_value(r.get("seed", "")), []).append(r)
-    seeds = {}
-    for s, srows in by_seed.items():
-      steps = np.array([_float(r.get("env_steps")) for r in srows])
-      evals = np.array([_float(r.get("eval_return")) for r in srows])
-      steps = np.where(np.isfinite(steps), steps, 0).astype(np.int64)
-      ok = np.isfinite(evals)
-      order = np.argsort(steps[ok], kind="stable")
-      seeds[s] = SeedData(env_steps=steps, eval_steps=steps[ok][order],
-                          eval_returns=evals[ok][order], source=str(run),
-                          diverged_epoch=_diverged_epoch(srows))
-    units.append((point, seeds, expected, forced))
+    units.append((point, _seed_data(group_rows, run), expected, forced))
   return units
+
+
+def _seed_data(rows: list[dict], run: Path) -> dict[Any, SeedData]:
+  """A grid point's metrics rows as each seed's steps and evaluations (in step order)."""
+  by_seed: dict[Any, list[dict]] = {}
+  for r in rows:
+    by_seed.setdefault(_grid_value(r.get("seed", "")), []).append(r)
+  seeds = {}
+  for s, srows in by_seed.items():
+    steps = np.array([_float(r.get("env_steps")) for r in srows])
+    evals = np.array([_float(r.get("eval_return")) for r in srows])
+    steps = np.where(np.isfinite(steps), steps, 0).astype(np.int64)
+    ok = np.isfinite(evals)
+    order = np.argsort(steps[ok], kind="stable")
+    seeds[s] = SeedData(env_steps=steps, eval_steps=steps[ok][order],
+                        eval_returns=evals[ok][order], source=str(run),
+                        diverged_epoch=_diverged_epoch(srows))
+  return seeds
 
 
 def _diverged_epoch(rows: list[dict]) -> int | None:
