@@ -43,11 +43,9 @@
 # archive of RETURN_LIMIT_BYTES (15000000) or more comes back in pieces, table3-<...>.tgz.0, .1,
 # ..., that `cat` joins), and the logs as $OUT/table3-logs.tgz, under logs/<machine's first call,
 # UTC>-<card>/ so that calls on other machines do not overwrite each other's (the device returns
-# at most 8 files, 2 folders deep). Unpack them here with
-#   for f in table3-*.tgz; do tar xzf $f -C results/table3/table3_gym; done
-#   for f in table3-*.tgz.0; do [ -e "$f" ] && cat "${f%.0}".[0-9] | tar xzf - -C results/table3/table3_gym; done
-#   find results/table3/table3_gym -name metrics.csv -exec xz -9 -T0 -f {} +   (the report reads
-#   metrics.csv.xz; the checkout travels to the device, 64 MiB at most with the wheels)
+# at most 8 files, 2 folders deep). Lay them into the tree here with
+#   python -m experiments.unpack_table3 FILES_AT   (finished programs only, metrics.csv kept as
+#   metrics.csv.xz: the checkout travels to the device, 64 MiB at most with the wheels)
 # The compilation cache
 # comes back as $OUT/jax_cache.tgz; what of it to keep in .jax_cache_carry here for later calls'
 # `carry: [".whl", ".jax_cache_carry"]`: experiments/device_queue.md.
