@@ -28,9 +28,10 @@ mps_stop() { echo quit | nvidia-cuda-mps-control; }
 # One line on the host's CPU for a call's card.txt: machines of one GPU kind come on different
 # hosts, and a run's host physics (and the host side of each step) depends on them.
 host_line() {
-  local model cpu l3
+  local model cpu l3 tpc
   model=$(lscpu 2>/dev/null | sed -n 's/^Model name: *//p' | head -n 1)
   cpu=$(lscpu 2>/dev/null | awk -F': *' '/^CPU family:/{f=$2} /^Model:/{m=$2} /^Stepping:/{s=$2} END{print "family " f " model " m " stepping " s}')
   l3=$(lscpu 2>/dev/null | sed -n 's/^L3 cache: *//p' | head -n 1)
-  echo "host: ${model:-unknown CPU} ($cpu), $(nproc) cores, L3 ${l3:-?}, cpu.max $(cat /sys/fs/cgroup/cpu.max 2>/dev/null || echo n/a), load $(cut -d' ' -f1-3 /proc/loadavg)"
+  tpc=$(lscpu 2>/dev/null | sed -n 's/^Thread(s) per core: *//p' | head -n 1)
+  echo "host: ${model:-unknown CPU} ($cpu), $(nproc) cores (${tpc:-?} thread(s) per core), L3 ${l3:-?}, cpu.max $(cat /sys/fs/cgroup/cpu.max 2>/dev/null || echo n/a), load $(cut -d' ' -f1-3 /proc/loadavg)"
 }

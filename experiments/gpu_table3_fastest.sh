@@ -20,6 +20,8 @@
 #   plain            the physics, then the gradient step
 #   overlap_physics  the gradient step computed while the host steps the physics
 #   overlap_both     that, and each epoch's evaluation episodes stepped in the next epoch's calls
+#   threads_8, threads_12  the plain order with the host's physics on 8 or 12 threads instead of
+#                    one per core (the rest left to the device runtime's and JAX's own threads)
 # The projections come back under $OUT/proj (projection.json, log.txt, choice.txt), the run's
 # results as gpu_table3.sh returns them.
 set -u
@@ -30,6 +32,8 @@ declare -A settings_of=(
   [plain]=""
   [overlap_physics]="--set overlap_physics=true"
   [overlap_both]="--set overlap_physics=true --set overlap_evaluation=true"
+  [threads_8]="--set physics_threads=8"
+  [threads_12]="--set physics_threads=12"
 )
 candidates=${CANDIDATES:-"plain overlap_physics"}
 for label in $candidates; do
@@ -45,6 +49,7 @@ import json, pathlib, sys
 configs = sorted(pathlib.Path(".table3_work", sys.argv[1]).glob("**/config.json"))
 config = json.loads(configs[0].read_text()) if configs else {}
 flags = [f"--set {k}=true" for k in ("overlap_physics", "overlap_evaluation") if config.get(k) is True]
+flags += [f"--set physics_threads={config['physics_threads']}"] if config.get("physics_threads") else []
 print(" ".join(flags))
 EOF
 )
