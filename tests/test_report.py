@@ -532,3 +532,22 @@ def test_paper_table_lays_ours_over_the_papers_per_cell(sweep):
   judged = verdict[("ant", "mqes_g >= dsac")]
   words = {"supports": "supported", "contradicts": "contradicted", "cannot tell": "can't tell"}
   assert ant[0].startswith(words[judged["verdict"]] + ": ")
+
+
+def test_runs_differing_only_in_scheduling_settings_are_one_cell(tmp_path):
+  """Scheduling settings (field_names.SCHEDULING_FIELDS) change no number: seeds of runs that
+  differ only in them are pooled; a run with another learning rate stays a cell of its own."""
+  from mqes_jax.field_names import SCHEDULING_FIELDS
+
+  assert set(SCHEDULING_FIELDS) <= rp.IGNORED_CONFIG_FIELDS
+  write_run(tmp_path / "a", make_config("ant", "sac", seeds=2, seed=0), {0: 10.0, 1: 20.0})
+  write_run(tmp_path / "b", make_config("ant", "sac", seeds=2, seed=2, physics_threads=8,
+                                        overlap_physics=True, overlap_evaluation=True),
+            {2: 30.0, 3: 40.0})
+  other = make_config("ant", "sac", seeds=2, seed=4)
+  other["learning"]["learning_rate"] = 1e-3
+  write_run(tmp_path / "c", other, {4: 90.0, 5: 90.0})
+  cells = {r["label"]: r for r in rp.report(tmp_path, last_epochs=K, plots=False)["cells"]}
+  assert len(cells) == 2
+  pooled = next(r for r in cells.values() if r["seeds"] == 4)
+  assert pooled["mean"] == pytest.approx(25.0) and sorted(pooled["seed_ids"]) == [0, 1, 2, 3]
