@@ -601,6 +601,21 @@ def _summary(config: TrainConfig, trainer: Trainer, members: list[dict], grid, r
   }
 
 
+def _record_chunk(out: Path, members: list[dict], rows: list[dict], new_rows: list[dict],
+                  warned: set, log) -> None:
+  """Adds a chunk's rows to ``rows`` and to metrics.csv (process 0 writes), and warns once per
+  member that diverged (``warned``: the members warned of so far)."""
+  file_begun = bool(rows)  # by a resume or this process's earlier chunks
+  rows.extend(new_rows)
+  for entry in diverged_members(new_rows, members):
+    key = member_key(entry, members[0])
+    if key not in warned:
+      warned.add(key)
+      log(divergence_warning(entry))
+  if jax.process_index() == 0:
+    _write_metrics(out / "metrics.csv", new_rows, file_begun)
+
+
 def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, progress: bool, log,
                      checkpoint_every_s, devices, max_chunks, stop_at) -> RunResult:
   """``train_run`` in a folder that is this run's alone: empty, or holding this very run."""
@@ -665,15 +680,7 @@ def _train_in_folder(config: TrainConfig, out: Path, members: list[dict], grid, 
     chunk_line = _chunk_line(config, epoch, this_chunk_s)
     if host:
       chunk_line += _host_physics_note(host_before, host.step_seconds_by_size)
-    new_rows = metrics_rows(metrics, members, epoch)
-    file_begun = bool(rows)  # by the resume above or this process's earlier chunks
-    rows.extend(new_rows)
-    for entry in diverged_members(new_rows, members):
-      if member_key(entry, members[0]) not in warned:
-        warned.add(member_key(entry, members[0]))
-        log(divergence_warning(entry))
-    if jax.process_index() == 0:
-      _write_metrics(out / "metrics.csv", new_rows, file_begun)
+    _record_chunk(out, members, rows, metrics_rows(metrics, members, epoch), warned, log)
     chunks_run += 1
     steps_run += chunk_epochs * config.steps_per_epoch
     epoch += chunk_epochs
