@@ -27,7 +27,17 @@
 #        use the card under it, the call runs without it),
 #        PACK_S (60: the archive below is rewritten this often, so a call cut at the device's limit
 #        still returns what had finished), SWEEP_FILE (experiments/table3_gym.toml; the Brax-task
-#        table: experiments/table3.toml with SETTINGS="--set overlap_evaluation=true")
+#        table: experiments/table3.toml with SETTINGS="--set overlap_evaluation=true"),
+#        DETACH (0: each sweep runs inside the call and stops itself, checkpointed, before the
+#        deadline; 1: each sweep runs in a process session of its own (setsid), which the device
+#        leaves running after the call returns, for as long as the machine is held: the program
+#        runs on between calls, with no checkpoint, read, compile or start-up at each call. The
+#        call waits for it until its deadline, returns what has finished, and says how much is
+#        left; the same call again on the warm machine waits for the same sweeps rather than
+#        starting them, and returns them once they have finished. A fresh machine has none of
+#        it: it starts them again. If a detached sweep is found ended between calls (the device
+#        is documented to leave a process session running, but if it did not), that machine's
+#        later calls run as DETACH=0. Needs MPS=0: the service stops with the call that started it)
 #
 # Results are those of `mqes-jax sweep`. An MJX step at a few environments is a long chain of small
 # kernels; without MPS several processes take turns on the card (nvidia-smi at 100%), so N
@@ -55,6 +65,10 @@ source benchmarks/device_setup.sh || exit 1
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 tasksets=$1; groups=${2:-"sac,dsac,mqes_g,mqes_q"}; seeds=${SEEDS:-10}; deadline=${DEADLINE_S:-540}
 settings=${SETTINGS:-}; checkpoint_s=${CHECKPOINT_S:-600}
+detach=${DETACH:-0}
+if [ "$detach" = 1 ] && [ "${MPS:-0}" = 1 ]; then
+  echo "DETACH=1 needs MPS=0: the service would stop at the end of this call, under sweeps still running" >&2; exit 2
+fi
 work=$PWD/.table3_work; logs=$work/logs; mkdir -p "$work" "$logs"
 # The machine's logs are named once, at its first call: later calls on the warm machine add to them.
 [ -e "$logs/.stamp" ] || echo "$(date -u +%Y%m%d-%H%M)-$(nvidia-smi --query-gpu=name --format=csv,noheader \
@@ -116,6 +130,22 @@ note_unfinished() {
     [ -d "$ck" ] || continue; run=${ck%/checkpoints}
     [ -e "$run/summary.json" ] || echo "NOTE: $1: ${run#$work/} (rerun its task to resume it)" | tee -a "$logs/card.txt"
   done
+  local pidfile
+  for pidfile in "$work"/*.pid; do
+    running "$pidfile" || continue
+    local name; name=$(basename "$pidfile" .pid)
+    echo "NOTE: still running, detached: $name; $(steps_left "$logs/$name.log") (the same call again waits for it)" | tee -a "$logs/card.txt"
+  done
+}
+running() {  # a detached sweep's pid file, its process alive (a zombie, ended but not yet reaped, is not)
+  local pid; pid=$(cat "$1" 2>/dev/null) || return 1
+  kill -0 "$pid" 2>/dev/null && [ "$(cut -d ' ' -f 3 "/proc/$pid/stat" 2>/dev/null)" != Z ]
+}
+steps_left() {  # a sweep's log: its epochs done and the seconds its other epochs take at its last chunk's rate
+  awk '/ epochs in chunks of /{for (i = 2; i <= NF; i++) if ($i == "epochs" && $(i + 1) == "in") total = $(i - 1)}
+       /^epochs [0-9]+-[0-9]+/{split($2, e, /[-:]/); s = $3; sub(/s,$/, "", s); rate = s / (e[2] - e[1]); done = e[2]}
+       END{if (total && rate) printf "epoch %d of %d, about %.0f s of steps left at its last chunk'"'"'s rate", done, total, (total - done) * rate
+           else printf "no chunk finished yet"}' "$1" 2>/dev/null
 }
 note_unfinished "unfinished, checkpointed"
 # XLA's allocator grows by regions that double in size, taking what it can get of the card, so
@@ -127,14 +157,44 @@ if [ "${#names[@]}" -gt 1 ] && [ -z "${XLA_PYTHON_CLIENT_MEM_FRACTION:-}" ]; the
   export XLA_PYTHON_CLIENT_MEM_FRACTION
   echo "${#names[@]} processes: each may hold ${XLA_PYTHON_CLIENT_MEM_FRACTION} of the card's memory" | tee -a "$logs/card.txt"
 fi
+# A pid file whose process is gone was not removed by its sweep's end: the machine ended that
+# sweep between calls. Then this machine's calls run checkpointed, as with DETACH=0.
+if [ "$detach" = 1 ]; then
+  for pidfile in "$work"/*.pid; do
+    [ -e "$pidfile" ] && ! running "$pidfile" && { rm -f "$pidfile"; touch "$work/.detach_ended"; }
+  done
+  if [ -e "$work/.detach_ended" ]; then
+    echo "NOTE: a detached sweep of this machine was ended between calls: running checkpointed, as DETACH=0" | tee -a "$logs/card.txt" >&2
+    detach=0
+  fi
+fi
 pids=()
 left=$(( deadline - ($(date +%s) - start) ))
+sweep_file=${SWEEP_FILE:-experiments/table3_gym.toml}
 for i in "${!names[@]}"; do
+  name=${names[$i]}; tasks=${run_tasks[$i]}; a=${run_algos[$i]}
+  if [ "$detach" = 1 ]; then
+    pidfile="$work/$name.pid"
+    if running "$pidfile"; then
+      echo "$name: still running, detached, since an earlier call: waiting for it" | tee -a "$logs/card.txt"; continue
+    fi
+    # No deadline and no checkpoint: the program runs on between calls until it ends. Its
+    # standard streams leave the call's, so the call can return while it runs.
+    setsid bash -c 'echo $$ > "$1"; s=$(date +%s)
+      python3 -m mqes_jax.cli sweep "$2" --tasks "$3" --algos "$4" --share-programs --seeds "$5" \
+        --out "$6" --no-progress $7 --checkpoint-every 1000000000 >> "$8" 2>&1
+      echo "$3 $4 rc=$? wall_s=$(( $(date +%s) - s )) (detached)" >> "$9"; rm -f "$1"' _ \
+      "$pidfile" "$sweep_file" "$tasks" "$a" "$seeds" "$work/$name" "$settings" "$logs/$name.log" \
+      "$logs/walls.txt" < /dev/null > /dev/null 2>&1 &
+    for _ in $(seq 50); do [ -e "$pidfile" ] && break; sleep 0.1; done
+    echo "$name: started detached (pid $(cat "$pidfile" 2>/dev/null))" | tee -a "$logs/card.txt"
+    continue
+  fi
   (
-    s=$(date +%s); name=${names[$i]}; tasks=${run_tasks[$i]}; a=${run_algos[$i]}
+    s=$(date +%s)
     # --stop-after: the sweep stops itself, checkpointed, after the last chunk that fits; timeout
     # is the fallback if a chunk overruns.
-    timeout --signal=TERM "$left" python3 -m mqes_jax.cli sweep "${SWEEP_FILE:-experiments/table3_gym.toml}" --tasks "$tasks" \
+    timeout --signal=TERM "$left" python3 -m mqes_jax.cli sweep "$sweep_file" --tasks "$tasks" \
       --algos "$a" --share-programs --seeds "$seeds" --out "$work/$name" --no-progress $settings \
       --stop-after $(( left - 15 )) \
       --checkpoint-every "$checkpoint_s" >> "$logs/$name.log" 2>&1
@@ -142,7 +202,15 @@ for i in "${!names[@]}"; do
   ) &
   pids+=($!)
 done
-wait "${pids[@]}"  # the sweeps only: a bare `wait` would also wait for the nvidia-smi logger
+if [ "$detach" = 1 ]; then  # wait for the detached sweeps until the call's deadline, packing meanwhile
+  while (( $(date +%s) - start < deadline - 20 )); do
+    alive=0; for name in "${names[@]}"; do running "$work/$name.pid" && alive=1; done
+    [ "$alive" = 0 ] && break
+    sleep 2
+  done
+else
+  wait "${pids[@]}"  # the sweeps only: a bare `wait` would also wait for the nvidia-smi logger
+fi
 kill $util_pid 2>/dev/null  # (already gone if nvidia-smi could not run)
 [ "${MPS:-0}" = 1 ] && mps_stop
 echo "total wall_s=$(( $(date +%s) - start ))" | tee -a "$logs/walls.txt"

@@ -15,8 +15,9 @@
 #
 # The candidates change only the order of work on the host and the card, never a number: each is
 # tested bit for bit against the plain order (tests/test_overlap_physics.py). A run keeps the
-# settings it started with, so a resumed program (a checkpoint in .table3_work) skips the
-# projections and runs with the settings its config records.
+# settings it started with, so a resumed program (a checkpoint in .table3_work, or with DETACH=1
+# a sweep still running since an earlier call) skips the projections and runs with the settings
+# its config records.
 #   plain            the physics, then the gradient step
 #   overlap_physics  the gradient step computed while the host steps the physics
 #   overlap_both     that, and each epoch's evaluation episodes stepped in the next epoch's calls
@@ -43,6 +44,7 @@ tasks=${spec%%:*}; algos=${spec#*:}
 name="${tasks//,/_}-${algos//,/_}"
 mkdir -p "$OUT/proj"
 resumed=$(find ".table3_work/$name" -path '*/checkpoints' -type d 2>/dev/null | head -n 1)
+[ -e ".table3_work/$name.pid" ] && resumed=detached  # (DETACH=1) still running since an earlier call
 if [ -n "$resumed" ]; then
   chosen=$(python3 - "$name" <<'EOF'
 import json, pathlib, sys

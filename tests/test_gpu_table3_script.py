@@ -31,6 +31,7 @@ case "$1 $2" in
   "-m pip") exit 0 ;;
   -c*) echo "jax (stand-in)"; exit 0 ;;
 esac
+echo "args: $*"
 out=""; tasks=""
 while [ $# -gt 0 ]; do
   case "$1" in --out) out=$2 ;; --tasks) tasks=$2 ;; esac; shift
@@ -39,7 +40,11 @@ cell="$out/${tasks//,/+}/algos"
 mkdir -p "$cell/checkpoints" "$out/report"
 echo "step,eval_return" > "$cell/metrics.csv"
 [ -n "${FAKE_METRICS_BYTES:-}" ] && head -c "$FAKE_METRICS_BYTES" /dev/urandom | base64 >> "$cell/metrics.csv"
-echo '{}' > "$cell/config.json"; echo '{}' > "$cell/summary.json"
+echo '{}' > "$cell/config.json"
+echo "compiled in 1.0s; 40 epochs in chunks of 10 on 1 device(s)"
+echo "epochs 0-10: 2.0s, 2.00 ms per step"
+[ -n "${FAKE_SWEEP_S:-}" ] && sleep "$FAKE_SWEEP_S"
+echo '{}' > "$cell/summary.json"
 head -c 100000 /dev/zero > "$cell/checkpoints/replay_buffer"
 echo "# report" > "$out/report/results.md"
 echo "sweep of $tasks done; memory fraction ${XLA_PYTHON_CLIENT_MEM_FRACTION:-uncapped}"
@@ -63,15 +68,21 @@ def device_copy(tmp_path):
   return root, fakes
 
 
-def _call(root, fakes, out, tasksets, **env_vars):
+def _run(root, fakes, out, tasksets, **env_vars) -> subprocess.CompletedProcess:
   """One device call: $OUT emptied first, as the device does."""
   shutil.rmtree(out, ignore_errors=True)
   out.mkdir()
-  env = {k: v for k, v in os.environ.items() if k not in ("MPS", "XLA_PYTHON_CLIENT_MEM_FRACTION")}
-  env.update(PATH=f"{fakes}:{os.environ['PATH']}", OUT=str(out), PACK_S="1", DEADLINE_S="60",
-             **env_vars)
-  r = subprocess.run(["bash", "experiments/gpu_table3.sh", tasksets], check=False, cwd=root,
-                     env=env, capture_output=True, text=True, timeout=120)
+  env = {k: v for k, v in os.environ.items()
+         if k not in ("MPS", "XLA_PYTHON_CLIENT_MEM_FRACTION", "DETACH")}
+  env.update({"PATH": f"{fakes}:{os.environ['PATH']}", "OUT": str(out), "PACK_S": "1",
+              "DEADLINE_S": "60", **env_vars})
+  return subprocess.run(["bash", "experiments/gpu_table3.sh", tasksets], check=False, cwd=root,
+                        env=env, capture_output=True, text=True, timeout=120)
+
+
+def _call(root, fakes, out, tasksets, **env_vars):
+  """One device call that succeeds: its archives' files by archive."""
+  r = _run(root, fakes, out, tasksets, **env_vars)
   assert r.returncode == 0, r.stdout + r.stderr
   return {p.name: sorted(m.name for m in tarfile.open(p).getmembers() if m.isfile())
           for p in out.glob("table3-*.tgz")}
@@ -142,3 +153,67 @@ def test_an_archive_too_big_to_come_back_whole_comes_back_in_pieces_that_join(de
     member = "./gym_a-sac_dsac_mqes_g_mqes_q/gym_a/algos/metrics.csv"
     back = tar.extractfile(member).read()
   assert back == (root / ".table3_work" / member).read_bytes()
+
+
+def test_a_detached_sweep_runs_on_after_its_call_and_the_next_call_waits_for_it(device_copy,
+                                                                              tmp_path):
+  """DETACH=1: the first call returns at its deadline (22 s less the 20 s it keeps for packing)
+  with the sweep still running and what is left said; the same call again starts nothing, waits
+  for that sweep and returns it finished."""
+  import time
+
+  root, fakes = device_copy
+  out = tmp_path / "out"
+  name = "gym_a-sac_dsac_mqes_g_mqes_q"
+  work = root / ".table3_work"
+  t0 = time.monotonic()
+  first = _run(root, fakes, out, "gym_a", DETACH="1", DEADLINE_S="22", FAKE_SWEEP_S="8")
+  assert first.returncode == 0, first.stdout + first.stderr
+  assert time.monotonic() - t0 < 8  # the detached sweep does not hold the call's output open
+  pid = int((work / f"{name}.pid").read_text())
+  os.kill(pid, 0)  # still running
+  assert (f"NOTE: still running, detached: {name}; epoch 10 of 40, about 6 s of steps left"
+          in first.stdout)
+  with tarfile.open(out / f"table3-{name}.tgz") as tar:
+    assert not [m for m in tar.getnames() if m.endswith("summary.json")]  # not finished yet
+  second = _run(root, fakes, out, "gym_a", DETACH="1", DEADLINE_S="60", FAKE_SWEEP_S="8")
+  assert second.returncode == 0, second.stdout + second.stderr
+  assert f"{name}: still running, detached, since an earlier call: waiting for it" in second.stdout
+  assert not (work / f"{name}.pid").exists()
+  with tarfile.open(out / f"table3-{name}.tgz") as tar:
+    assert f"./{name}/gym_a/algos/summary.json" in tar.getnames()
+  log = (work / "logs" / f"{name}.log").read_text()
+  assert log.count("sweep of gym_a done") == 1  # started once, by the first call
+  walls = (work / "logs" / "walls.txt").read_text()
+  assert "gym_a sac,dsac,mqes_g,mqes_q rc=0" in walls and "(detached)" in walls
+  args = next(line for line in log.splitlines() if line.startswith("args: "))
+  assert "--stop-after" not in args and "--checkpoint-every 1000000000" in args  # runs to its end
+
+
+def test_detach_with_the_multi_process_service_is_refused_before_anything_starts(device_copy,
+                                                                                tmp_path):
+  root, fakes = device_copy
+  r = _run(root, fakes, tmp_path / "out", "gym_a", DETACH="1", MPS="1")
+  assert r.returncode == 2 and "DETACH=1 needs MPS=0" in r.stderr
+  assert not (root / ".table3_work").exists()
+
+
+def test_a_detached_sweep_ended_between_calls_makes_the_machine_run_checkpointed(device_copy,
+                                                                               tmp_path):
+  """If the device ended a detached sweep after its call (its pid file left, its process gone),
+  the next call says so and runs the sweep as DETACH=0 does: inside the call, with a deadline."""
+  import signal
+
+  root, fakes = device_copy
+  out = tmp_path / "out"
+  name = "gym_a-sac_dsac_mqes_g_mqes_q"
+  work = root / ".table3_work"
+  first = _run(root, fakes, out, "gym_a", DETACH="1", DEADLINE_S="21", FAKE_SWEEP_S="30")
+  assert first.returncode == 0, first.stdout + first.stderr
+  os.killpg(os.getpgid(int((work / f"{name}.pid").read_text())), signal.SIGKILL)  # as a machine would
+  second = _run(root, fakes, out, "gym_a", DETACH="1")
+  assert second.returncode == 0, second.stdout + second.stderr
+  assert "a detached sweep of this machine was ended between calls" in second.stderr, second.stdout
+  log = (work / "logs" / f"{name}.log").read_text()
+  assert "--stop-after" in [l for l in log.splitlines() if l.startswith("args: ")][-1]
+  assert (work / name / "gym_a" / "algos" / "summary.json").exists()
