@@ -217,3 +217,24 @@ def test_a_detached_sweep_ended_between_calls_makes_the_machine_run_checkpointed
   log = (work / "logs" / f"{name}.log").read_text()
   assert "--stop-after" in [l for l in log.splitlines() if l.startswith("args: ")][-1]
   assert (work / name / "gym_a" / "algos" / "summary.json").exists()
+
+
+def test_what_a_call_returns_unpacks_into_the_tree(device_copy, tmp_path):
+  """experiments/unpack_table3.py reads the script's own archives: a finished program (here in
+  pieces) and the logs, into the tree; metrics kept compressed."""
+  import lzma
+
+  from experiments import unpack_table3
+
+  root, fakes = device_copy
+  out = tmp_path / "out"
+  _call(root, fakes, out, "gym_a", RETURN_LIMIT_BYTES="20000", FAKE_METRICS_BYTES="50000")
+  tree = tmp_path / "tree"
+  assert unpack_table3.main([str(out), "--into", str(tree), "--cache", str(tmp_path / "cache"),
+                             "--no-report"]) == 0
+  run = "gym_a-sac_dsac_mqes_g_mqes_q/gym_a/algos"
+  sent = (root / ".table3_work" / run / "metrics.csv").read_bytes()
+  assert lzma.decompress((tree / run / "metrics.csv.xz").read_bytes()) == sent
+  assert not (tree / run / "checkpoints").exists() and not (tree / run / "metrics.csv").exists()
+  stamp = (root / ".table3_work" / "logs" / ".stamp").read_text().strip()
+  assert (tree / "logs" / stamp / "walls.txt").exists()
