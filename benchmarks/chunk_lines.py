@@ -7,6 +7,7 @@ members x evaluation episodes for evaluations). This reads such logs back, so th
 of a program can be set beside its projection (``benchmarks.table3_projection``).
 
     python -m benchmarks.chunk_lines LOG [LOG ...] --csv OUT.csv
+    python -m benchmarks.chunk_lines --left LOG     # a running sweep: epochs done, seconds left
 
 Prints, per log, its chunks' seconds (warm-up, training, the last with its evaluations) and their
 host physics share; ``--csv`` writes every chunk as a row. A log that holds several calls (a
@@ -27,6 +28,7 @@ _CHUNK = re.compile(r"^epochs (\d+)-(\d+)( \(warm-up\))?: ([\d.]+)s, ([\d.]+) ms
 _HOST = re.compile(r"; host physics ([\d.]+)s \(([^)]*)\)")
 _BY_SIZE = re.compile(r"([\d.]+)s in calls of (\d+) simulations")
 _CHECKPOINT = re.compile(r"; checkpoint ([\d.]+)s")
+_EPOCHS = re.compile(r"; (\d+) epochs in chunks of \d+")  # the run's compile line
 
 
 class Chunk(NamedTuple):
@@ -66,6 +68,20 @@ def read_log(path) -> list[Chunk]:
   return [by_start[e] for e in sorted(by_start)]
 
 
+def steps_left(path) -> str:
+  """A running sweep's progress, from its log: the epochs done of its run's, and the seconds the
+  others take at its last chunk's rate (``gpu_table3.sh``'s note on a detached sweep)."""
+  path = Path(path)
+  epochs = _EPOCHS.findall(path.read_text()) if path.is_file() else []
+  chunks = read_log(path) if epochs else []
+  if not chunks:
+    return "no chunk finished yet"
+  total, last = int(epochs[-1]), chunks[-1]
+  rate = last.seconds / (last.last_epoch - last.first_epoch)
+  return (f"epoch {last.last_epoch} of {total}, about {(total - last.last_epoch) * rate:.0f} s of "
+          "steps left at its last chunk's rate")
+
+
 class Totals(NamedTuple):
   chunks: int
   seconds: float
@@ -99,7 +115,13 @@ def main(argv=None) -> int:
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   parser.add_argument("logs", nargs="+", type=Path, help="run logs (a device call's sweep logs)")
   parser.add_argument("--csv", type=Path, help="write every chunk as a row here")
+  parser.add_argument("--left", action="store_true",
+                      help="only each log's epochs done and the seconds of steps left (a running sweep's)")
   ns = parser.parse_args(argv)
+  if ns.left:
+    for path in ns.logs:
+      print(steps_left(path))
+    return 0
   missing = [str(p) for p in ns.logs if not p.is_file()]
   if missing:
     print(f"chunk_lines: no such log: {', '.join(missing)}", file=sys.stderr)

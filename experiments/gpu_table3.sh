@@ -141,11 +141,8 @@ running() {  # a detached sweep's pid file, its process alive (a zombie, ended b
   local pid; pid=$(cat "$1" 2>/dev/null) || return 1
   kill -0 "$pid" 2>/dev/null && [ "$(cut -d ' ' -f 3 "/proc/$pid/stat" 2>/dev/null)" != Z ]
 }
-steps_left() {  # a sweep's log: its epochs done and the seconds its other epochs take at its last chunk's rate
-  awk '/ epochs in chunks of /{for (i = 2; i <= NF; i++) if ($i == "epochs" && $(i + 1) == "in") total = $(i - 1)}
-       /^epochs [0-9]+-[0-9]+/{split($2, e, /[-:]/); s = $3; sub(/s,$/, "", s); rate = s / (e[2] - e[1]); done = e[2]}
-       END{if (total && rate) printf "epoch %d of %d, about %.0f s of steps left at its last chunk'"'"'s rate", done, total, (total - done) * rate
-           else printf "no chunk finished yet"}' "$1" 2>/dev/null
+steps_left() {  # a running sweep's log: its epochs done, and the seconds of steps left at its last chunk's rate
+  python3 -m benchmarks.chunk_lines --left "$1" 2>/dev/null || printf "no chunk finished yet"
 }
 note_unfinished "unfinished, checkpointed"
 # XLA's allocator grows by regions that double in size, taking what it can get of the card, so

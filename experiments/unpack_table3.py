@@ -30,6 +30,8 @@ import tarfile
 from pathlib import Path, PurePosixPath
 from typing import NamedTuple
 
+from mqes_jax.atomic_files import atomic_path
+
 DEFAULT_INTO = "results/table3/table3_gym"
 CACHE_KEPT = ("xla_gpu_per_fusion_autotune_cache_dir", "jit__digests")
 """Names (their start) of the compilation cache's entries worth carrying to a fresh machine."""
@@ -117,13 +119,12 @@ def unpack_program(name: str, data: bytes, into: Path) -> Outcome:
 
 
 def compress_metrics(folder: Path) -> list[Path]:
-  """Replaces each metrics.csv under ``folder`` by metrics.csv.xz (written whole, then renamed)."""
+  """Replaces each metrics.csv under ``folder`` by metrics.csv.xz (written atomically)."""
   done = []
   for csv_path in sorted(folder.rglob("metrics.csv")):
     xz_path = csv_path.with_name("metrics.csv.xz")
-    part = xz_path.with_name(xz_path.name + ".part")
-    part.write_bytes(lzma.compress(csv_path.read_bytes(), preset=9))
-    part.replace(xz_path)
+    with atomic_path(xz_path) as tmp:
+      tmp.write_bytes(lzma.compress(csv_path.read_bytes(), preset=9))
     csv_path.unlink()
     done.append(xz_path)
   return done

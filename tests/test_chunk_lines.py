@@ -38,3 +38,16 @@ def test_a_resumed_log_counts_each_chunk_once_and_writes_its_rows(tmp_path):
   rows = (tmp_path / "c.csv").read_text().splitlines()
   assert rows[0].endswith("host_s_calls_of_4,host_s_calls_of_40,checkpoint_s") and len(rows) == 4
   assert chunk_lines.main([str(tmp_path / "absent.log")]) == 2
+
+
+def test_a_running_sweeps_steps_left_at_its_last_chunks_rate(tmp_path):
+  """40 epochs in chunks of 10: the chunk 10-20 took 3 s, so the 20 epochs left take 6 s."""
+  config = TrainConfig(task="point_mass", steps=4000, epochs_per_chunk=10)
+  log = tmp_path / "run.log"
+  assert chunk_lines.steps_left(log) == "no chunk finished yet"
+  log.write_text("compiled in 1.0s; 40 epochs in chunks of 10 on 1 device(s)\n")
+  assert chunk_lines.steps_left(log) == "no chunk finished yet"
+  with log.open("a") as f:
+    f.write(_chunk_line(config, 0, 2.0) + "\n" + _chunk_line(config, 10, 3.0) + "\n")
+  assert chunk_lines.steps_left(log) == ("epoch 20 of 40, about 6 s of steps left at its last "
+                                         "chunk's rate")

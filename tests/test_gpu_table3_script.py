@@ -11,6 +11,7 @@ import os
 import pathlib
 import shutil
 import subprocess
+import sys
 import tarfile
 
 import pytest
@@ -29,6 +30,7 @@ esac
 FAKE_PYTHON3 = """#!/bin/bash
 case "$1 $2" in
   "-m pip") exit 0 ;;
+  "-m benchmarks.chunk_lines") exec {python} "$@" ;;
   -c*) echo "jax (stand-in)"; exit 0 ;;
 esac
 echo "args: $*"
@@ -62,7 +64,10 @@ def device_copy(tmp_path):
   (root / ".whl").mkdir()
   fakes = tmp_path / "bin"
   fakes.mkdir()
-  for name, text in (("nvidia-smi", FAKE_NVIDIA_SMI), ("python3", FAKE_PYTHON3)):
+  (root / "benchmarks" / "__init__.py").write_text("")
+  shutil.copy(REPO / "benchmarks" / "chunk_lines.py", root / "benchmarks")  # its --left, for real
+  for name, text in (("nvidia-smi", FAKE_NVIDIA_SMI),
+                     ("python3", FAKE_PYTHON3.replace("{python}", sys.executable))):
     (fakes / name).write_text(text)
     (fakes / name).chmod(0o755)
   return root, fakes
